@@ -21,17 +21,36 @@ def empty_scene(**kw):
     """A hand-built scene: no solids unless given, ego parked at the origin
     facing world +x (road along x), so ego and world frames coincide at t = 0."""
     z3, z1 = np.zeros((0, 3)), np.zeros(0)
-    args = dict(road_origin=np.zeros(2), road_yaw=0.0, box_center=z3, box_half=z3, box_yaw=z1,
-                box_velocity=np.zeros((0, 2)), box_color=z3, box_class=np.zeros(0, int), sphere_center=z3,
-                sphere_radius=z1, sphere_color=z3, ego_speed=0.0, ego_lane=0.0, weave=(0.0, 1.0, 0.0))
+    args = dict(
+        road_origin=np.zeros(2),
+        road_yaw=0.0,
+        box_center=z3,
+        box_half=z3,
+        box_yaw=z1,
+        box_velocity=np.zeros((0, 2)),
+        box_color=z3,
+        box_class=np.zeros(0, int),
+        sphere_center=z3,
+        sphere_radius=z1,
+        sphere_color=z3,
+        ego_speed=0.0,
+        ego_lane=0.0,
+        weave=(0.0, 1.0, 0.0),
+    )
     args.update(kw)
     return uw.Scene(**args)
 
 
 def one_box_scene(center, half, yaw=0.0, velocity=(0.0, 0.0), cls=uw.BUILDING, **kw):
-    return empty_scene(box_center=np.array([center], float), box_half=np.array([half], float),
-                       box_yaw=np.array([yaw]), box_velocity=np.array([velocity], float),
-                       box_color=np.ones((1, 3)) * 0.5, box_class=np.array([cls]), **kw)
+    return empty_scene(
+        box_center=np.array([center], float),
+        box_half=np.array([half], float),
+        box_yaw=np.array([yaw]),
+        box_velocity=np.array([velocity], float),
+        box_color=np.ones((1, 3)) * 0.5,
+        box_class=np.array([cls]),
+        **kw,
+    )
 
 
 # ---- geometry of the sensors ----------------------------------------------------
@@ -52,8 +71,10 @@ def test_camera_rig_matches_nuscenes_layout():
         assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
         forward = R[:, 2]  # camera z axis in the ego frame
         yaw = math.degrees(math.atan2(forward[1], forward[0]))
-        assert np.isclose(yaw, {"front": 0, "front_right": -55, "front_left": 55, "back": 180, "back_left": 110,
-                                "back_right": -110}[n]) or (n == "back" and np.isclose(abs(yaw), 180))
+        assert np.isclose(
+            yaw,
+            {"front": 0, "front_right": -55, "front_left": 55, "back": 180, "back_left": 110, "back_right": -110}[n],
+        ) or (n == "back" and np.isclose(abs(yaw), 180))
         assert np.allclose(R[:, 1], [0, 0, -1])  # image rows go down
         fov = 2 * math.degrees(math.atan(CFG.image_size[1] / 2 / K[i, 0, 0]))
         assert np.isclose(fov, CFG.back_camera_fov if n == "back" else CFG.camera_fov)
@@ -165,9 +186,13 @@ def test_scene_has_every_kind_of_thing():
 def test_fused_static_points_stay_put_while_a_moving_car_smears():
     # a parked car at x = 8 and a car driving at 6 m/s along +x at y = -4, ego standing still
     scene = empty_scene(
-        box_center=np.array([[8.0, 4.0, 0.8], [0.0, -4.0, 0.8]]), box_half=np.array([[2.25, 0.95, 0.8]] * 2),
-        box_yaw=np.zeros(2), box_velocity=np.array([[0.0, 0.0], [6.0, 0.0]]), box_color=np.ones((2, 3)),
-        box_class=np.array([uw.VEHICLE, uw.VEHICLE]))
+        box_center=np.array([[8.0, 4.0, 0.8], [0.0, -4.0, 0.8]]),
+        box_half=np.array([[2.25, 0.95, 0.8]] * 2),
+        box_yaw=np.zeros(2),
+        box_velocity=np.array([[0.0, 0.0], [6.0, 0.0]]),
+        box_color=np.ones((2, 3)),
+        box_class=np.array([uw.VEHICLE, uw.VEHICLE]),
+    )
     pts = uw.fuse_lidar(scene, 0, CFG, num_keyframes=3)
     pts = pts[pts[:, 2] > 1e-3]  # off the ground
     parked = pts[pts[:, 1] > 2]
@@ -217,9 +242,15 @@ def test_voxelize_bounds_and_floor_indexing():
     D, H, W = CFG.grid_shape
     eps = 1e-6
     cases = [  # point, expected (iz, iy, ix) or None when dropped
-        ((x0, y0, z0), (0, 0, 0)), ((x0 - eps, 0, 0), None), ((0, y0 - eps, 0), None), ((0, 0, z0 - eps), None),
-        ((x1 - eps, y1 - eps, z1 - eps), (D - 1, H - 1, W - 1)), ((x1, 0, 0), None), ((0, y1, 0), None),
-        ((0, 0, z1), None), ((x0 + 0.3 * CFG.voxel_size[0] - 1.0, 0, 0), None),  # -0.7 voxels: floor -1, not 0
+        ((x0, y0, z0), (0, 0, 0)),
+        ((x0 - eps, 0, 0), None),
+        ((0, y0 - eps, 0), None),
+        ((0, 0, z0 - eps), None),
+        ((x1 - eps, y1 - eps, z1 - eps), (D - 1, H - 1, W - 1)),
+        ((x1, 0, 0), None),
+        ((0, y1, 0), None),
+        ((0, 0, z1), None),
+        ((x0 + 0.3 * CFG.voxel_size[0] - 1.0, 0, 0), None),  # -0.7 voxels: floor -1, not 0
         ((0.0, 0.0, 0.0), (math.floor(-z0 / CFG.voxel_size[2]), H // 2, W // 2)),
     ]
     for point, expected in cases:
@@ -265,7 +296,8 @@ def test_semantic_targets_from_geometry():
     sem = uw.semantic_targets(scene, 0, CFG)
     centers = uw.voxel_centers(CFG)
     inside = np.all(np.abs(centers - [5.5, 0.5, 1.0]) < 1.0 - 1e-9, -1) | np.all(
-        (centers >= [4.5, -0.5, 0.0]) & (centers < [6.5, 1.5, 2.0]), -1)
+        (centers >= [4.5, -0.5, 0.0]) & (centers < [6.5, 1.5, 2.0]), -1
+    )
     np.testing.assert_array_equal(sem == uw.VEHICLE, inside)
     ground = math.floor(-CFG.pc_range[2] / CFG.voxel_size[2])
     y = np.abs(centers[ground, ..., 1])  # the road runs along x here, so l = y
@@ -358,8 +390,12 @@ def test_focal_loss_matches_the_formula_and_reduces_to_weighted_bce():
     logits = torch.randn(2, 4, 8, 6, 6, generator=gen) * 3
     targets = torch.rand(2, 4, 8, 6, 6, generator=gen) > 0.8
     for alpha, gamma in [(0.25, 2.0), (0.5, 1.0), (0.9, 0.5)]:
-        torch.testing.assert_close(uw.focal_loss(logits, targets, alpha, gamma).double(),
-                                   focal_by_hand(logits, targets, alpha, gamma), rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(
+            uw.focal_loss(logits, targets, alpha, gamma).double(),
+            focal_by_hand(logits, targets, alpha, gamma),
+            rtol=1e-5,
+            atol=1e-7,
+        )
     bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, targets.float(), reduction="none")
     weights = torch.where(targets, 0.25, 0.75)
     torch.testing.assert_close(uw.focal_loss(logits, targets, 0.25, 0.0), (weights * bce).mean())
@@ -399,10 +435,17 @@ def test_model_rejects_wrong_shapes_with_a_clear_message():
 
 
 def test_bad_config_values_raise_with_the_field_name():
-    for kw, match in [(dict(voxel_size=(0.0, 1.0, 0.5)), "voxel_size"), (dict(voxel_size=(0.7, 1.0, 0.5)), "whole number"),
-                      (dict(future_frames=-1), "future_frames"), (dict(fused_keyframes=2), "odd"),
-                      (dict(image_size=(35, 64)), "divisible"), (dict(decoder_channels=4), "C = C' \\* D"),
-                      (dict(pc_range=(1, 0, 0, 0, 1, 1)), "pc_range"), (dict(label_fraction=0.0), "label_fraction"),
-                      (dict(batch_size=0), "batch_size"), (dict(focal_alpha=2.0), "typo")]:
+    for kw, match in [
+        (dict(voxel_size=(0.0, 1.0, 0.5)), "voxel_size"),
+        (dict(voxel_size=(0.7, 1.0, 0.5)), "whole number"),
+        (dict(future_frames=-1), "future_frames"),
+        (dict(fused_keyframes=2), "odd"),
+        (dict(image_size=(35, 64)), "divisible"),
+        (dict(decoder_channels=4), "C = C' \\* D"),
+        (dict(pc_range=(1, 0, 0, 0, 1, 1)), "pc_range"),
+        (dict(label_fraction=0.0), "label_fraction"),
+        (dict(batch_size=0), "batch_size"),
+        (dict(focal_alpha=2.0), "typo"),
+    ]:
         with pytest.raises(ValueError, match=match):
             uw.Config(**kw)

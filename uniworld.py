@@ -71,6 +71,9 @@ CLASS_COLORS = np.array(
 )
 
 
+MAX_CARS_PER_LANE = 15  # the free slots for moving cars in the ego's lane (see make_scene)
+
+
 # ---- 1. Config -------------------------------------------------------------
 # One dataclass holds every knob. The defaults are the demo's. `validate` runs
 # on construction, so an impossible value fails here and not deep inside.
@@ -115,7 +118,7 @@ class Config:
     """Returns farther than this are dropped, metres."""
 
     # World.
-    moving_cars_per_lane: int = 10
+    moving_cars_per_lane: int = 13
     """Moving cars per lane (four lanes, two each way) along the whole road."""
 
     # Model.
@@ -128,23 +131,25 @@ class Config:
     """Channels of the image encoder's trunk."""
     context_channels: int = 24
     """Channels C of the lifted features that are splatted into BEV."""
+    bev_width: int = 64
+    """Channels inside the BEV encoder."""
     bev_channels: int = 64
-    """Channels of the BEV encoder output; must equal decoder_channels * D."""
+    """Channels C of the BEV encoder output; must equal decoder_channels * D."""
     decoder_channels: int = 8
     """C' of the paper's reshape C = C' * D (Sec. 3.1)."""
 
     # Training.
-    batch_size: int = 4
+    batch_size: int = 2
     lr: float = 3e-3
     """AdamW learning rate, for pre-training and fine-tuning."""
     weight_decay: float = 1e-4
-    pretrain_steps: int = 300
-    finetune_steps: int = 120
-    pretrain_scenes: int = 24
+    pretrain_steps: int = 500
+    finetune_steps: int = 50
+    pretrain_scenes: int = 16
     """Unlabelled scenes (images + LiDAR) for pre-training."""
     labelled_scenes: int = 8
     """Scenes with human-style 3D labels for fine-tuning."""
-    eval_scenes: int = 6
+    eval_scenes: int = 4
     """Held-out scenes, never trained on."""
     label_fraction: float = 0.25
     """The small fraction of labelled scenes used by the demo's low-label rows."""
@@ -176,6 +181,8 @@ class Config:
                 fail(name, "must be > 0")
         if not (0 < self.camera_fov < 180 and 0 < self.back_camera_fov < 180):
             fail("camera_fov", "fields of view must lie in (0, 180) degrees")
+        if self.moving_cars_per_lane > MAX_CARS_PER_LANE:
+            fail("moving_cars_per_lane", f"must be <= {MAX_CARS_PER_LANE}, the free slots of the ego's lane")
         for name in ("sweeps_between", "future_frames", "pretrain_steps", "finetune_steps", "moving_cars_per_lane"):
             if getattr(self, name) < 0:
                 fail(name, "must be >= 0")
@@ -242,11 +249,16 @@ class Config:
 
 ROAD_HALF_WIDTH, SIDEWALK_EDGE = 9.0, 12.0  # |l| where road and sidewalk end, m
 LANES = (-5.25, -1.75, 1.75, 5.25)  # lane centres; l < 0 drives towards +s
-LANE_SPEEDS = ((3.0, 5.0), (7.0, 9.0))  # m/s ranges of the (outer, inner) lanes: the inner lanes are faster
+LANE_SPEEDS = ((3.5, 4.5), (7.5, 8.5))  # m/s ranges of the (outer, inner) lanes: the inner lanes are faster
 EGO_LANE = -1.75  # the ego keeps to the inner right lane, so in its frame a car's lane (and so its
 # direction and rough speed) follows from where the car is: one frame shows how the world will move
 PARKING_L = 8.0  # parking lane centre, m
 CAR_SIZE = (4.5, 1.9, 1.6)  # length, width, height, m
+STREET = (-70.0, 130.0)  # s range of a street, m: enough for every keyframe's grid and sensors
+FACADES = np.array([[0.80, 0.55, 0.40], [0.85, 0.80, 0.65], [0.60, 0.60, 0.65], [0.70, 0.35, 0.30], [0.90, 0.90, 0.85]])
+PAINTS = np.array(
+    [[0.85, 0.1, 0.1], [0.1, 0.3, 0.9], [0.95, 0.8, 0.1], [0.1, 0.7, 0.3], [0.9, 0.45, 0.1], [0.6, 0.2, 0.8]]
+)
 SKY = np.array([0.62, 0.76, 0.95])
 SUN = np.array([0.35, 0.25, 0.90]) / np.linalg.norm([0.35, 0.25, 0.90])
 
@@ -290,110 +302,49 @@ def world_to_road(scene: Scene, xy):
 def make_scene(cfg: Config, seed: int) -> Scene:
     """A random street for `seed` (same seed -> identical scene)."""
     rng = np.random.default_rng(seed)
-    boxes = []  # (s, l, z_bottom, length, width, height, yaw relative to road, v along s, colour, class)
-
-    def add_row(side, l_near, lengths, gaps, depths, heights, colors, cls):
-        s = -70.0 + rng.uniform(0, gaps[1])
-        while s < 130.0:
-            length, depth = rng.uniform(*lengths), rng.uniform(*depths)
-            boxes.append(
-                (
-                    s + length / 2,
-                    side * (l_near + depth / 2),
-                    0.0,
-                    length,
-                    depth,
-                    rng.uniform(*heights),
-                    0.0,
-                    0.0,
-                    colors[rng.integers(len(colors))] * rng.uniform(0.8, 1.1),
-                    cls,
-                )
-            )
-            s += length + rng.uniform(*gaps)
-
-    facades = np.array(
-        [[0.80, 0.55, 0.40], [0.85, 0.80, 0.65], [0.60, 0.60, 0.65], [0.70, 0.35, 0.30], [0.90, 0.90, 0.85]]
-    )
-    paints = np.array(
-        [[0.8, 0.1, 0.1], [0.1, 0.2, 0.7], [0.9, 0.9, 0.9], [0.15, 0.15, 0.15], [0.9, 0.7, 0.1], [0.3, 0.6, 0.3]]
-    )
-    for side in (-1, 1):
-        add_row(side, SIDEWALK_EDGE + rng.uniform(0.5, 2.0), (6, 15), (0.5, 5), (6, 12), (4, 12), facades, BUILDING)
-        s = -70.0 + rng.uniform(0, 8)  # parked cars, facing the direction of their side's traffic
-        while s < 130.0:
+    start, end = STREET
+    rows, trees = [], []  # rows: s, l, length, width, height, yaw to the road, speed along s, r, g, b, class
+    for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
+        s, setback = start, SIDEWALK_EDGE + rng.uniform(0.5, 2.0)
+        while s < end:  # a row of buildings behind the sidewalk
+            length, depth, height = rng.uniform(6, 15), rng.uniform(6, 12), rng.uniform(4, 12)
+            color = FACADES[rng.integers(len(FACADES))] * rng.uniform(0.8, 1.1)
+            rows.append((s + length / 2, side * (setback + depth / 2), length, depth, height, 0, 0, *color, BUILDING))
+            s += length + rng.uniform(0.5, 5)
+        for s in np.arange(start, end, CAR_SIZE[0] + 3.5) + rng.uniform(0, 3):  # parked cars face their traffic
             if rng.random() < 0.6:
-                boxes.append(
-                    (
-                        s,
-                        side * PARKING_L,
-                        0.0,
-                        *CAR_SIZE,
-                        0.0 if side < 0 else math.pi,
-                        0.0,
-                        paints[rng.integers(len(paints))],
-                        VEHICLE,
-                    )
-                )
-            s += CAR_SIZE[0] + rng.uniform(1.5, 6.0)
-    trees = []  # (s, l, crown radius)
-    for side in (-1, 1):
-        s = -70.0 + rng.uniform(0, 10)
-        while s < 130.0:
-            trees.append((s, side * rng.uniform(10.0, 11.0), rng.uniform(1.0, 1.6)))
+                yaw = 0 if side < 0 else math.pi
+                rows.append((s, side * PARKING_L, *CAR_SIZE, yaw, 0, *PAINTS[rng.integers(len(PAINTS))], VEHICLE))
+        s = start + rng.uniform(0, 10)
+        while s < end:  # trees on the sidewalk: a trunk box and a crown sphere
+            trees.append((s, side * rng.uniform(10, 11), rng.uniform(1.0, 1.6)))
+            rows.append((s, trees[-1][1], 0.35, 0.35, 2.4, 0, 0, 0.40, 0.28, 0.18, VEGETATION))
             s += rng.uniform(7, 16)
-    lane_speed = {lane: rng.uniform(*LANE_SPEEDS[abs(lane) < 3.5]) for lane in LANES}
-    ego_lane = EGO_LANE
-    ego_speed = lane_speed[ego_lane]
-    for lane in LANES:
-        direction = 1.0 if lane < 0 else -1.0
-        speed = lane_speed[lane]
-        slots = rng.choice(np.arange(-60.0, 120.0, 2 * CAR_SIZE[0] + 2.0), cfg.moving_cars_per_lane, replace=False)
-        for s in slots:
-            if lane == ego_lane and abs(s) < 12.0:  # keep clear of the ego car (same speed, same lane)
-                continue
-            boxes.append(
-                (
-                    s,
-                    lane,
-                    0.0,
-                    *CAR_SIZE,
-                    0.0 if direction > 0 else math.pi,
-                    direction * speed,
-                    paints[rng.integers(len(paints))],
-                    VEHICLE,
-                )
-            )
-    for s, l, r in trees:  # trunks are thin boxes
-        boxes.append((s, l, 0.0, 0.35, 0.35, 2.4, 0.0, 0.0, np.array([0.40, 0.28, 0.18]), VEGETATION))
-
-    b = boxes
-    s, l = np.array([x[0] for x in b]), np.array([x[1] for x in b])
-    road_yaw = rng.uniform(-math.pi, math.pi)
-    scene = Scene(
-        road_origin=rng.uniform(-100, 100, 2),
-        road_yaw=road_yaw,
-        box_center=np.zeros((len(b), 3)),
-        box_half=np.array([x[3:6] for x in b]) / 2,
-        box_yaw=road_yaw + np.array([x[6] for x in b]),
-        box_velocity=np.zeros((len(b), 2)),
-        box_color=np.clip(np.array([x[8] for x in b]), 0, 1),
-        box_class=np.array([x[9] for x in b]),
-        sphere_center=np.zeros((len(trees), 3)),
-        sphere_radius=np.array([t[2] for t in trees]),
-        sphere_color=np.clip(np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(trees), 1)), 0, 1),
-        ego_speed=ego_speed,
-        ego_lane=ego_lane,
+    speeds = {lane: (1 if lane < 0 else -1) * rng.uniform(*LANE_SPEEDS[abs(lane) < 3.5]) for lane in LANES}
+    slots = np.arange(start + 10, end - 10, 2 * CAR_SIZE[0] + 2)  # a car's length + a gap
+    for lane, speed in speeds.items():  # moving cars; in the ego's lane they keep clear of it (same speed)
+        for s in rng.choice(slots[(lane != EGO_LANE) | (np.abs(slots) > 12)], cfg.moving_cars_per_lane, replace=False):
+            rows.append((s, lane, *CAR_SIZE, 0 if speed > 0 else math.pi, speed, *PAINTS[rng.integers(6)], VEHICLE))
+    b, t = np.array(rows, float), np.array(trees)
+    yaw, origin = rng.uniform(-math.pi, math.pi), rng.uniform(-100, 100, 2)
+    along, left = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+    return Scene(
+        road_origin=origin,
+        road_yaw=yaw,
+        box_center=np.column_stack([origin + b[:, :1] * along + b[:, 1:2] * left, b[:, 4] / 2]),
+        box_half=b[:, 2:5] / 2,
+        box_yaw=yaw + b[:, 5],
+        box_velocity=b[:, 6:7] * along,
+        box_color=np.clip(b[:, 7:10], 0, 1),
+        box_class=b[:, 10].astype(int),
+        sphere_center=np.column_stack([origin + t[:, :1] * along + t[:, 1:2] * left, 2.4 + 0.5 * t[:, 2]]),
+        sphere_radius=t[:, 2],
+        sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)),
+        ego_speed=speeds[EGO_LANE],
+        ego_lane=EGO_LANE,
         weave=(rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi)),
         seed=seed,
     )
-    scene.box_center[:, :2] = road_to_world(scene, s, l)
-    scene.box_center[:, 2] = np.array([x[2] + x[5] / 2 for x in b])
-    v_s = np.array([x[7] for x in b])
-    scene.box_velocity[:] = v_s[:, None] * np.array([math.cos(road_yaw), math.sin(road_yaw)])
-    scene.sphere_center[:, :2] = road_to_world(scene, [t[0] for t in trees], [t[1] for t in trees])
-    scene.sphere_center[:, 2] = 2.4 + 0.5 * scene.sphere_radius
-    return scene
 
 
 def ego_pose(scene: Scene, t: float) -> np.ndarray:
@@ -726,6 +677,9 @@ def occupancy_targets(scene: Scene, t: int, cfg: Config, cache: dict | None = No
     )
 
 
+MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
+
+
 def voxel_centers(cfg: Config) -> np.ndarray:
     """Ego-frame centre of every voxel, (D, H, W, 3) as (x, y, z)."""
     D, H, W = cfg.grid_shape
@@ -769,10 +723,13 @@ def semantic_targets(scene: Scene, t: int, cfg: Config) -> np.ndarray:
 
 
 def moving_masks(scene: Scene, t: int, cfg: Config) -> np.ndarray:
-    """(T, D, H, W) bool: voxels a moving object fills at keyframe t or at
-    t + k, in the ego frame of t. Motion-aware IoU is counted only inside them.
-    The ground layer is left out: the road under a car is occupied whether the
-    car is there or not, so those voxels cannot tell motion apart."""
+    """(T, D, H, W) bool: where moving-object IoU is counted. Horizon k: the
+    voxels a moving object fills at keyframe t or at t + k (ego frame of t),
+    widened by MOVING_MARGIN voxels in x and y. Without the margin, nearly all
+    counted voxels are occupied in the (smeared) target, and predicting "all
+    occupied" would beat any forecast; with it, free space around the cars
+    counts too, so a blurry or a stale forecast pays. The ground layer is left
+    out: the road under a car is occupied whether or not the car is there."""
     pose = ego_pose(scene, t * cfg.keyframe_dt)
     now = label_grid(scene, t * cfg.keyframe_dt, pose, cfg, moving_only=True) > 0
     masks = np.stack(
@@ -780,6 +737,12 @@ def moving_masks(scene: Scene, t: int, cfg: Config) -> np.ndarray:
             now | (label_grid(scene, (t + k) * cfg.keyframe_dt, pose, cfg, moving_only=True) > 0)
             for k in range(1 + cfg.future_frames)
         ]
+    )  # (T, D, H, W)
+    r, (_, H, W) = MOVING_MARGIN, cfg.grid_shape
+    padded = np.pad(masks, ((0, 0), (0, 0), (r, r), (r, r)))
+    masks = np.any(
+        [padded[..., r + dy : r + dy + H, r + dx : r + dx + W] for dy in range(-r, r + 1) for dx in range(-r, r + 1)],
+        axis=0,
     )
     z_ground = math.floor(-cfg.pc_range[2] / cfg.voxel_size[2])
     if 0 <= z_ground < masks.shape[1]:
@@ -877,6 +840,70 @@ def subset(data: dict, fraction: float) -> dict:
     return {k: v[keep] for k, v in data.items()}
 
 
+# data_tiny/: a few sequences saved with every array, for the notebooks and
+# tests. The test suite regenerates it and compares, so it cannot drift.
+TINY_SEEDS = (7, 8)
+TINY_README = """# data_tiny
+
+Written by `python uniworld.py --make-data data_tiny` (the default Config);
+`uniworld.load_data_tiny()` reads it back. One file, `scenes.npz`, holds
+{n} samples (keyframes) of the scenes with seeds {seeds}:
+
+| array | shape | meaning |
+|---|---|---|
+| images | (S, 6, 3, H, W) uint8 | the six camera images |
+| depth | (S, 6, H, W) float16 | depth along each camera's z axis, m (inf = sky) |
+| intrinsics, cam2ego | (S, 6, 3, 3), (S, 6, 4, 4) | the camera rig |
+| ego2world | (S, 4, 4) | the ego pose |
+| lidar, lidar_labels | (P, 3), (P,) | one LiDAR sweep per sample, ego frame, class ids; |
+| lidar_count | (S,) | sample i owns points sum(count[:i]) .. sum(count[:i+1]) |
+| occupancy | (S, T, D, H, W) bool | fused-LiDAR occupancy now and at F future keyframes |
+| semantic | (S, D, H, W) int8 | class ids (CLASSES in uniworld.py) |
+| moving | (S, T, D, H, W) bool | the voxels where moving-object IoU is counted |
+| boxes | (S, 32, 9) float32 | vehicles (x, y, z, l, w, h, yaw, vx, vy), NaN rows pad |
+| scene, keyframe | (S,) | the scene seed and keyframe index of each sample |
+| config | str | the Config as JSON |
+"""
+
+
+def make_data_tiny(path: str, cfg: Config | None = None):
+    """Write data_tiny/ (scenes.npz and its README) for the scenes TINY_SEEDS."""
+    cfg = cfg or Config()
+    data = build_dataset(cfg, TINY_SEEDS)
+    frames = [render_frame(make_scene(cfg, int(s)), int(t), cfg) for s, t in zip(data["scene"], data["keyframe"])]
+    data.update(
+        depth=np.stack([f["depth"] for f in frames]).astype(np.float16),
+        ego2world=np.stack([f["ego2world"] for f in frames]),
+        lidar=np.concatenate([f["lidar"] for f in frames]),
+        lidar_labels=np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8),
+        lidar_count=np.array([len(f["lidar"]) for f in frames]),
+        config=json.dumps(dataclasses.asdict(cfg)),
+    )
+    write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
+    readme = TINY_README.format(n=len(frames), seeds=", ".join(map(str, TINY_SEEDS)))
+    write_atomic(os.path.join(path, "README.md"), lambda p: open(p, "w").write(readme))
+
+
+def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data_tiny")) -> dict:
+    """Read data_tiny/scenes.npz; a missing, corrupt or outdated file raises
+    an error that says how to regenerate it."""
+    fix = f"regenerate it with `python uniworld.py --make-data {path}`"
+    file = os.path.join(path, "scenes.npz")
+    try:
+        with np.load(file) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{file} does not exist: {fix}") from None
+    except Exception as e:
+        raise ValueError(f"{file} is not a readable .npz file ({e}): {fix}") from None
+    missing = set(LABELS + ("images", "depth", "lidar", "config")) - set(data)
+    if missing:
+        raise ValueError(f"{file} lacks the arrays {sorted(missing)}: {fix}")
+    if json.loads(str(data["config"])) != json.loads(json.dumps(dataclasses.asdict(Config()))):
+        raise ValueError(f"{file} was written with another Config than this uniworld.py's default: {fix}")
+    return data
+
+
 def to_device(data: dict, idx, device, keys=("images", "intrinsics", "cam2ego")):
     """Samples idx of `data` as tensors; images become float in [0, 1]."""
     out = {k: torch.as_tensor(data[k][idx]).to(device) for k in keys}
@@ -969,17 +996,19 @@ class ImageEncoder(nn.Module):
 
 class BEVEncoder(nn.Module):
     """A small 2D U-Net on the BEV grid: (B, C, H, W) -> (B, bev_channels, H, W).
-    Two downsamplings give a receptive field of about +-13 cells: enough to
-    move a car's features to where it will be a second or two later."""
+    Two downsamplings give a receptive field of about +-12 cells: enough to
+    move a car's features to where it will be a second or two later. The last
+    layer is 1x1, as a 3x3 at full resolution would cost half the step."""
 
     def __init__(self, cfg: Config):
         super().__init__()
-        c = cfg.bev_channels
-        self.inp = conv_bn(cfg.context_channels, c)
+        c = cfg.bev_width
+        self.inp = conv_bn(cfg.context_channels + 2, c)  # + the two coordinate channels
         self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))  # (H/2, W/2)
         self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))  # (H/4, W/4)
         self.up1 = conv_bn(2 * c, c)
-        self.up0 = conv_bn(2 * c, c)
+        c_out = cfg.bev_channels
+        self.up0 = nn.Sequential(nn.Conv2d(2 * c, c_out, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
     def forward(self, x):
         x0 = self.inp(x)  # (B, c, H, W)
@@ -998,6 +1027,12 @@ class Encoder(nn.Module):
         self.cfg = cfg
         self.image_encoder = ImageEncoder(cfg)
         self.bev_encoder = BEVEncoder(cfg)
+        # The BEV cells' (x, y) centres, scaled to [-1, 1], as two extra input channels: a fixed positional
+        # encoding (BEVFormer learns one). Convolutions alone cannot tell one lane from another, and here
+        # where a car is says which way and how fast it drives.
+        _, H, W = cfg.grid_shape
+        y, x = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
+        self.register_buffer("bev_coords", torch.stack([x, y])[None], persistent=False)  # (1, 2, H, W)
 
     def forward(self, images, intrinsics, cam2ego):
         cfg = self.cfg
@@ -1015,7 +1050,7 @@ class Encoder(nn.Module):
         lifted = lifted.view(B, N, cfg.num_depth_bins, -1, h, w).permute(0, 1, 2, 4, 5, 3)  # (B, N, Dd, h, w, C)
         points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
         bev = splat(lifted.reshape(B, -1, lifted.shape[-1]), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
-        return self.bev_encoder(bev)
+        return self.bev_encoder(torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1))  # (B, C + 2, H, W) in
 
 
 class OccupancyDecoder(nn.Module):
@@ -1125,6 +1160,12 @@ def focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25,
         raise ValueError(f"focal gamma = {gamma}: must be >= 0 (the paper's gamma = 0.25 is a typo for 2)")
     if logits.shape != targets.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and targets {tuple(targets.shape)} must have the same shape")
+    return focal_terms(logits, targets, alpha, gamma)
+
+
+def focal_terms(logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """Eq. 1 without the checks of focal_loss (the loss experiment uses it to
+    show what the paper's printed alpha = 2, gamma = 0.25 would do)."""
     targets = targets.to(logits.dtype)
     log_pt = -F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     pt = log_pt.exp()
@@ -1220,7 +1261,9 @@ def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="tra
     """AdamW on `loss_fn(model, batch) -> scalar` for `steps` steps of
     cfg.batch_size samples (shuffled epochs). Returns the loss history."""
     model.to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
+    )  # fused: one kernel
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
     n, order, history, start = len(data["images"]), [], [], time.time()
     gen = np.random.default_rng(cfg.seed)
@@ -1243,10 +1286,13 @@ def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="tra
     return history
 
 
-def pretrain(cfg: Config, data: dict, device="cpu", steps: int | None = None, frames: int | None = None, log_every=25):
+def pretrain(
+    cfg: Config, data: dict, device="cpu", steps: int | None = None, frames: int | None = None, loss=None, log_every=25
+):
     """Label-free 4D occupancy pre-training (paper Sec. 3.2). `frames` limits
     the supervised horizons (1 = 3D pre-training of the current frame only,
-    as Occ-BEV). Returns the model and its loss history."""
+    as Occ-BEV); `loss(logits, targets)` replaces the focal loss. Returns the
+    model and its loss history."""
     seed_everything(cfg.seed)
     model = UniWorld(cfg)
     T = 1 + cfg.future_frames if frames is None else frames
@@ -1255,6 +1301,8 @@ def pretrain(cfg: Config, data: dict, device="cpu", steps: int | None = None, fr
     def loss_fn(model, data, idx):
         batch = to_device(data, idx, device, ("images", "intrinsics", "cam2ego", "occupancy"))
         logits = model(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        if loss is not None:
+            return loss(logits[:, :T], batch["occupancy"][:, :T])
         return focal_loss(logits[:, :T], batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
 
     history = train(
@@ -1498,14 +1546,24 @@ def plot_occupancy(prob: np.ndarray, target: np.ndarray, cfg: Config, threshold=
     import matplotlib.pyplot as plt
 
     T = target.shape[0]
-    rows = [("target", target), ("4D prediction", prob > np.reshape(threshold, (-1, 1, 1, 1))),
-            ("static world", np.repeat(target[:1], T, 0))]
+    rows = [
+        ("target", target),
+        ("4D prediction", prob > np.reshape(threshold, (-1, 1, 1, 1))),
+        ("static world", np.repeat(target[:1], T, 0)),
+    ]
     fig, axes = plt.subplots(3, T, figsize=(3 * T, 9), squeeze=False)
     z0 = math.floor(-cfg.pc_range[2] / cfg.voxel_size[2]) + 1  # first layer above the ground
     for r, (name, occ) in enumerate(rows):
         for k in range(T):
-            show_bev(axes[r, k], occ[k, z0:].sum(0), cfg, f"{name}, +{k * cfg.keyframe_dt:.1f} s", cmap="viridis",
-                     vmin=0, vmax=occ.shape[1] - z0)
+            show_bev(
+                axes[r, k],
+                occ[k, z0:].sum(0),
+                cfg,
+                f"{name}, +{k * cfg.keyframe_dt:.1f} s",
+                cmap="viridis",
+                vmin=0,
+                vmax=occ.shape[1] - z0,
+            )
             axes[r, k].label_outer()
     fig.tight_layout()
     return fig
@@ -1561,7 +1619,7 @@ def load_checkpoint(path: str, cfg: Config) -> UniWorld:
 
 def encoder_state(model: nn.Module) -> dict:
     """The weights that transfer: image encoder, view transform and BEV encoder."""
-    return {k[len("encoder."):]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
 
 
 def fit_thresholds(model, data, device, samples=32) -> list:
@@ -1570,7 +1628,9 @@ def fit_thresholds(model, data, device, samples=32) -> list:
     part = {k: v[:samples] for k, v in data.items()}
     prob = torch.sigmoid(predict(model, part, device)).numpy()
     grid = np.arange(0.05, 0.95, 0.05)
-    return [float(max(grid, key=lambda th: iou(prob[:, k] > th, part["occupancy"][:, k]))) for k in range(prob.shape[1])]
+    return [
+        float(max(grid, key=lambda th: iou(prob[:, k] > th, part["occupancy"][:, k]))) for k in range(prob.shape[1])
+    ]
 
 
 def evaluate_pretraining(model, train_data, eval_data, device) -> dict:
@@ -1581,10 +1641,15 @@ def evaluate_pretraining(model, train_data, eval_data, device) -> dict:
     pred = prob > np.array(thresholds)[None, :, None, None, None]
     occ = eval_data["occupancy"]
     static = occupancy_metrics(np.repeat(occ[:, :1], occ.shape[1], 1), eval_data)
-    empty = occupancy_metrics(np.zeros_like(occ), eval_data)
-    return dict(threshold=thresholds, **occupancy_metrics(pred, eval_data), static_world_iou=static["iou"],
-                static_world_iou_moving=static["iou_moving"], empty_iou=empty["iou"], empty_iou_moving=empty["iou_moving"],
-                _prob=prob)
+    full = occupancy_metrics(np.ones_like(occ), eval_data)
+    return dict(
+        threshold=thresholds,
+        **occupancy_metrics(pred, eval_data),
+        static_world_iou=static["iou"],
+        static_world_iou_moving=static["iou_moving"],
+        full_iou_moving=full["iou_moving"],
+        _prob=prob,
+    )
 
 
 def evaluate_finetuned(model, task, eval_data, device) -> dict:
@@ -1596,8 +1661,16 @@ def evaluate_finetuned(model, task, eval_data, device) -> dict:
 
 def quick(cfg: Config) -> Config:
     """A tiny budget that exercises every step in seconds (tests, --quick)."""
-    return dataclasses.replace(cfg, pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2,
-                               eval_scenes=1, keyframes_per_scene=2, batch_size=2)
+    return dataclasses.replace(
+        cfg,
+        pretrain_steps=4,
+        finetune_steps=3,
+        pretrain_scenes=2,
+        labelled_scenes=2,
+        eval_scenes=1,
+        keyframes_per_scene=2,
+        batch_size=2,
+    )
 
 
 def print_table(res: dict, cfg: Config):
@@ -1605,15 +1678,22 @@ def print_table(res: dict, cfg: Config):
     p = res["pretrain"]
     heads = "".join(f"{'now' if k == 0 else f'+{k * cfg.keyframe_dt:.1f}s':>8}" for k in range(T))
     print(f"\nPre-training, {cfg.eval_scenes} held-out scenes        {heads}")
-    for name, key in [("occupancy IoU      4D model", "iou"), ("                   static world", "static_world_iou"),
-                      ("moving-object IoU  4D model", "iou_moving"), ("                   static world", "static_world_iou_moving"),
-                      ("                   all empty", "empty_iou_moving")]:
+    for name, key in [
+        ("occupancy IoU      4D model", "iou"),
+        ("                   static world", "static_world_iou"),
+        ("moving-object IoU  4D model", "iou_moving"),
+        ("                   static world", "static_world_iou_moving"),
+        ("                   all occupied", "full_iou_moving"),
+    ]:
         print(f"  {name:<36}" + "".join(f"{v:8.3f}" for v in p[key]))
     print(f"\nFine-tuning, {cfg.eval_scenes} held-out scenes     labels        scratch  pretrained    gain")
     for task, key in (("finetune", "miou"), ("detection", "map"), ("detection", "nds")):
         rows = res[task]
         for frac in dict.fromkeys(r["label_fraction"] for r in rows):
-            a, b = (next(r[key] for r in rows if r["label_fraction"] == frac and r["init"] == i) for i in ("scratch", "pretrained"))
+            a, b = (
+                next(r[key] for r in rows if r["label_fraction"] == frac and r["init"] == i)
+                for i in ("scratch", "pretrained")
+            )
             name = {"miou": "semantic occupancy mIoU", "map": "detection mAP", "nds": "detection NDS"}[key]
             print(f"  {name:<30} {frac:>6.0%} ({rows[0]['scenes'][str(frac)]} sc.)  {a:8.3f}  {b:10.3f}  {b - a:+7.3f}")
     print()
@@ -1625,8 +1705,10 @@ def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
     """The whole method on the toy: data, pre-training, fine-tuning, metrics,
     figures and results.json in `out`."""
     start = time.time()
-    print(f"UniWorld demo, seed {cfg.seed}: {cfg.pretrain_scenes} unlabelled, {cfg.labelled_scenes} labelled and "
-          f"{cfg.eval_scenes} held-out scenes of {cfg.keyframes_per_scene} keyframes")
+    print(
+        f"UniWorld demo, seed {cfg.seed}: {cfg.pretrain_scenes} unlabelled, {cfg.labelled_scenes} labelled and "
+        f"{cfg.eval_scenes} held-out scenes of {cfg.keyframes_per_scene} keyframes"
+    )
     pre = build_dataset(cfg, scene_seeds(cfg, "pretrain"), ("occupancy",), workers)
     lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes"), workers)
     ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
@@ -1637,7 +1719,11 @@ def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
     occ = evaluate_pretraining(model, pre, ev, device)
     prob = occ.pop("_prob")
     print("2) Fine-tuning: the pre-trained encoder vs a fresh one, on few and on all labelled scenes")
-    rows, losses, state = {"semantic": [], "detection": []}, {"pre-training": {"4D occupancy": pre_loss}}, encoder_state(model)
+    rows, losses, state = (
+        {"semantic": [], "detection": []},
+        {"pre-training": {"4D occupancy": pre_loss}},
+        encoder_state(model),
+    )
     for task, frac in [("semantic", cfg.label_fraction), ("semantic", 1.0), ("detection", cfg.label_fraction)]:
         sub = subset(lab, frac)
         for init in ("scratch", "pretrained"):
@@ -1649,19 +1735,34 @@ def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
         r["scenes"] = scenes
 
     def gain(task, key):
-        a, b = (next(r[key] for r in rows[task] if r["label_fraction"] == cfg.label_fraction and r["init"] == i)
-                for i in ("scratch", "pretrained"))
+        a, b = (
+            next(r[key] for r in rows[task] if r["label_fraction"] == cfg.label_fraction and r["init"] == i)
+            for i in ("scratch", "pretrained")
+        )
         return b > a, f"{b:.3f} vs {a:.3f}"
 
     last = cfg.future_frames
-    claims = [(*gain("semantic", "miou"), f"pre-trained beats scratch on semantic occupancy mIoU at {cfg.label_fraction:.0%} labels"),
-              (*gain("detection", "map"), f"pre-trained beats scratch on detection mAP at {cfg.label_fraction:.0%} labels"),
-              (occ["iou_moving"][last] > occ["static_world_iou_moving"][last],
-               f"{occ['iou_moving'][last]:.3f} vs {occ['static_world_iou_moving'][last]:.3f}",
-               f"the 4D model beats the static world on moving objects at +{last * cfg.keyframe_dt:.1f} s")]
-    res = dict(seed=cfg.seed, seconds=0.0, config=dataclasses.asdict(cfg), pretrain=dict(loss=pre_loss, **occ),
-               finetune=rows["semantic"], detection=rows["detection"],
-               claims=[dict(holds=bool(h), text=f"{t} ({v})") for h, v, t in claims])
+    claims = [
+        (
+            *gain("semantic", "miou"),
+            f"pre-trained beats scratch on semantic occupancy mIoU at {cfg.label_fraction:.0%} labels",
+        ),
+        (*gain("detection", "map"), f"pre-trained beats scratch on detection mAP at {cfg.label_fraction:.0%} labels"),
+        (
+            occ["iou_moving"][last] > occ["static_world_iou_moving"][last],
+            f"{occ['iou_moving'][last]:.3f} vs {occ['static_world_iou_moving'][last]:.3f}",
+            f"the 4D model beats the static world on moving objects at +{last * cfg.keyframe_dt:.1f} s",
+        ),
+    ]
+    res = dict(
+        seed=cfg.seed,
+        seconds=0.0,
+        config=dataclasses.asdict(cfg),
+        pretrain=dict(loss=pre_loss, **occ),
+        finetune=rows["semantic"],
+        detection=rows["detection"],
+        claims=[dict(holds=bool(h), text=f"{t} ({v})") for h, v, t in claims],
+    )
     print_table(res, cfg)
 
     i = 0  # figures of the first held-out sample
@@ -1675,7 +1776,7 @@ def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
     draw_boxes(axes[0], ev["boxes"][i])
     show_bev(axes[1], semantic_bev(ev["semantic"][i]) * 0.4 + 0.6, cfg, "detections (red) vs truth (black)")
     draw_boxes(axes[1], ev["boxes"][i])
-    det = decode_boxes(predict(ft, {k: v[i:i + 1] for k, v in ev.items()}, device), cfg)[0]
+    det = decode_boxes(predict(ft, {k: v[i : i + 1] for k, v in ev.items()}, device), cfg)[0]
     draw_boxes(axes[1], det[det[:, 9] > 0.3], "red")
     fig.tight_layout()
     save_figure(fig, os.path.join(out, "bev.png"))
@@ -1685,9 +1786,272 @@ def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
     return res
 
 
+# The paper's experiments in miniature. Each runs `seeds` seeds, prints a
+# table, and writes DIR/NAME/results.json (every number) and DIR/NAME/NAME.png.
+EXPERIMENTS = ("label-efficiency", "fusion-frames", "3d-vs-4d", "loss")
+FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
+
+
+def downstream(cfg, lab, ev, state, fractions, device) -> dict:
+    """Fine-tune both tasks at every label fraction: {task: {fraction: metric}}."""
+    out = {"semantic mIoU": {}, "detection mAP": {}, "detection NDS": {}}
+    for frac in fractions:
+        sub = subset(lab, frac)
+        for task in ("semantic", "detection"):
+            m = evaluate_finetuned(finetune(cfg, sub, task, state, device, log_every=0)[0], task, ev, device)
+            if task == "semantic":
+                out["semantic mIoU"][str(frac)] = m["miou"]
+            else:
+                out["detection mAP"][str(frac)], out["detection NDS"][str(frac)] = m["map"], m["nds"]
+    return out
+
+
+def label_density(data: dict) -> dict:
+    """How full fused labels are, and how much moving cars smear: the share of
+    the labels' occupied voxels (above ground) on moving objects that lies
+    outside the objects' true boxes at that keyframe."""
+    occ, z0 = data["occupancy"][:, 0], math.floor(-Config().pc_range[2] / Config().voxel_size[2]) + 1
+    near_moving = np.zeros_like(data["moving"][:, 0])  # voxels within 3 m of a moving car
+    for dy in range(-3, 4):
+        near_moving |= np.roll(data["moving"][:, 0], dy, axis=2)
+    on = occ[:, z0:] & near_moving[:, z0:]
+    return dict(
+        occupied_fraction=float(occ.mean()), smear=float((on & ~data["moving"][:, 0, z0:]).sum() / max(on.sum(), 1))
+    )
+
+
+def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", workers: int = 2) -> dict:
+    if name not in EXPERIMENTS:
+        raise ValueError(f"--experiment {name!r}: choose one of {', '.join(EXPERIMENTS)}")
+    start, runs = time.time(), []
+    for s in range(seeds):
+        c = dataclasses.replace(cfg, seed=cfg.seed + s)
+        print(f"{name}: seed {c.seed} ({s + 1}/{seeds})", flush=True)
+        lab = build_dataset(c, scene_seeds(c, "labelled"), ("semantic", "boxes"), workers)
+        ev = build_dataset(c, scene_seeds(c, "eval"), LABELS, workers)
+        pre = build_dataset(c, scene_seeds(c, "pretrain"), ("occupancy",), workers)
+        fr = [c.label_fraction]
+        run = dict(seed=c.seed, variants={})
+        if name == "label-efficiency":
+            run["variants"]["scratch"] = downstream(c, lab, ev, None, FRACTIONS, device)
+            for label, frames in (("3D pre-training", 1), ("4D pre-training", None)):
+                state = encoder_state(pretrain(c, pre, device, frames=frames, log_every=0)[0])
+                run["variants"][label] = downstream(c, lab, ev, state, FRACTIONS, device)
+        elif name == "fusion-frames":
+            run["variants"]["no pre-training"] = downstream(c, lab, ev, None, fr, device)
+            for n in (1, 3, 5):
+                cn = dataclasses.replace(c, fused_keyframes=n)
+                pre_n = build_dataset(cn, scene_seeds(cn, "pretrain"), ("occupancy",), workers)
+                ev_n = build_dataset(cn, scene_seeds(cn, "eval")[:2], ("occupancy", "moving"), workers)
+                state = encoder_state(pretrain(cn, pre_n, device, log_every=0)[0])
+                run["variants"][f"{n} keyframes"] = dict(
+                    **downstream(c, lab, ev, state, fr, device), **label_density(ev_n)
+                )
+        elif name == "3d-vs-4d":
+            run["variants"]["no pre-training"] = downstream(c, lab, ev, None, fr, device)
+            for label, frames in (("3D (current frame)", 1), ("4D (current + future)", None)):
+                model = pretrain(c, pre, device, frames=frames, log_every=0)[0]
+                occ = evaluate_pretraining(model, pre, ev, device)
+                if frames == 1:  # a 3D model knows no future: its forecast is its current prediction, held still
+                    prob = occ.pop("_prob")[:, :1].repeat(c.future_frames + 1, 1)
+                    occ.update(occupancy_metrics(prob > occ["threshold"][0], ev))
+                occ.pop("_prob", None)
+                run["variants"][label] = dict(
+                    **downstream(c, lab, ev, encoder_state(model), fr, device),
+                    iou=occ["iou"],
+                    iou_moving=occ["iou_moving"],
+                )
+            run["static_world_iou_moving"] = occ["static_world_iou_moving"]
+        else:  # loss
+            run["variants"]["no pre-training"] = downstream(c, lab, ev, None, fr, device)
+            for label, loss in (("focal (0.25, 2)", None), ("BCE", lambda x, t: focal_terms(x, t, 0.5, 0.0))):
+                model, history = pretrain(c, pre, device, loss=loss, log_every=0)
+                occ = evaluate_pretraining(model, pre, ev, device)
+                run["variants"][label] = dict(
+                    **downstream(c, lab, ev, encoder_state(model), fr, device),
+                    iou=occ["iou"],
+                    iou_moving=occ["iou_moving"],
+                    loss=history,
+                )
+            steps = max(c.pretrain_steps // 5, 2)  # the paper's printed values, briefly: the loss runs away
+            history = pretrain(c, pre, device, steps, loss=lambda x, t: focal_terms(x, t, 2.0, 0.25), log_every=0)[1]
+            run["paper_printed_alpha2_gamma025_loss"] = history
+        runs.append(run)
+    res = dict(
+        experiment=name,
+        seeds=seeds,
+        seconds=round(time.time() - start, 1),
+        config=dataclasses.asdict(cfg),
+        runs=runs,
+        summary=summarize(runs),
+    )
+    print_summary(name, res["summary"])
+    folder = os.path.join(out, name)
+    save_figure(plot_experiment(name, res), os.path.join(folder, f"{name}.png"))
+    write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
+    print(f"wrote {folder}/results.json and {name}.png in {res['seconds']:.0f}s")
+    return res
+
+
+def summarize(runs: list) -> dict:
+    """Mean and std over seeds of every scalar (or per-fraction) number."""
+    out = {}
+    for variant in runs[0]["variants"]:
+        for metric, value in runs[0]["variants"][variant].items():
+            if metric == "loss":
+                continue
+            keys = value.keys() if isinstance(value, dict) else range(len(value)) if isinstance(value, list) else [None]
+            for k in keys:
+                vals = [
+                    r["variants"][variant][metric] if k is None else r["variants"][variant][metric][k] for r in runs
+                ]
+                out.setdefault(variant, {}).setdefault(metric, {})[str(k)] = (float(np.mean(vals)), float(np.std(vals)))
+    return out
+
+
+def print_summary(name: str, summary: dict):
+    print(f"\n{name}: mean +- std over seeds")
+    for variant, metrics in summary.items():
+        for metric, values in metrics.items():
+            cells = "  ".join(f"{'' if k == 'None' else k + ': '}{m:.3f}+-{s:.3f}" for k, (m, s) in values.items())
+            print(f"  {variant:<24} {metric:<18} {cells}")
+
+
+def plot_experiment(name: str, res: dict):
+    import matplotlib.pyplot as plt
+
+    summary = res["summary"]
+    metrics = ["semantic mIoU", "detection mAP"]
+    fig, axes = plt.subplots(1, 3 if name != "label-efficiency" else 2, figsize=(13, 3.8))
+    for ax, metric in zip(axes, metrics):
+        for i, (variant, values) in enumerate(summary.items()):
+            m = values[metric]
+            if name == "label-efficiency":
+                f = [float(k) for k in m]
+                ax.errorbar(
+                    f, [v[0] for v in m.values()], [v[1] for v in m.values()], label=variant, marker="o", capsize=3
+                )
+                ax.set(xscale="log", xticks=f, xticklabels=[f"{x:.0%}" for x in f], xlabel="labelled scenes used")
+            else:
+                ((mean, std),) = m.values()
+                ax.bar(i, mean, yerr=std, capsize=3, label=variant)
+                ax.set_xticks([])
+        ax.set(title=metric, ylabel=metric)
+        ax.legend(fontsize=7)
+    if name != "label-efficiency":
+        ax = axes[2]
+        key = {"fusion-frames": "smear", "3d-vs-4d": "iou_moving", "loss": "iou"}[name]
+        for variant, values in summary.items():
+            if key in values:
+                v = values[key]
+                ax.errorbar(
+                    range(len(v)),
+                    [a for a, _ in v.values()],
+                    [b for _, b in v.values()],
+                    marker="o",
+                    label=variant,
+                    capsize=3,
+                )
+        if name == "loss":
+            ax2 = ax.twinx()
+            ax2.plot(np.mean([r["paper_printed_alpha2_gamma025_loss"] for r in res["runs"]], 0), "r", lw=1)
+            ax2.set_ylabel("loss with alpha = 2, gamma = 0.25", color="r")
+        ax.set(
+            title={
+                "smear": "label smear on moving cars",
+                "iou_moving": "moving-object IoU per horizon",
+                "iou": "occupancy IoU per horizon",
+            }[key]
+        )
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{name} ({res['seeds']} seeds, held-out scenes)")
+    fig.tight_layout()
+    return fig
+
+
+def cumsum_splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """The original LSS "cumsum trick", kept only to compare with `splat` in
+    the benchmark: sort points by cell, cumulative-sum their features, keep
+    the last sum of every cell and difference consecutive ones."""
+    B, P, C = features.shape
+    D, H, W = cfg.grid_shape
+    idx = torch.floor((points - torch.tensor(cfg.pc_range[:3])) / torch.tensor(cfg.voxel_size)).long()
+    keep = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
+    ranks = ((torch.arange(B)[:, None] * H + idx[..., 1]) * W + idx[..., 0])[keep]
+    x, order = features[keep], None
+    ranks, order = ranks.sort()
+    x = x[order].cumsum(0)
+    last = torch.ones_like(ranks, dtype=torch.bool)
+    last[:-1] = ranks[1:] != ranks[:-1]
+    x, ranks = x[last], ranks[last]
+    x = torch.cat([x[:1], x[1:] - x[:-1]])
+    return features.new_zeros(B * H * W, C).index_copy_(0, ranks, x).view(B, H, W, C).permute(0, 3, 1, 2)
+
+
+def run_bench(cfg: Config):
+    """Speed of the parts that set the demo's time, as medians of repeats."""
+
+    def median_ms(fn, repeats=9):
+        fn()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return 1000 * float(np.median(times))
+
+    scene = make_scene(cfg, 0)
+    frames = iter(range(1000))
+    print(
+        f"render one keyframe (6 images {cfg.image_size[0]}x{cfg.image_size[1]} + LiDAR): "
+        f"{median_ms(lambda: render_frame(scene, next(frames) % 8, cfg)):.1f} ms  (target <= 100 ms)"
+    )
+    data = scene_samples(cfg, 1, ("occupancy",))
+    model = UniWorld(cfg)
+    opt = torch.optim.AdamW(model.parameters(), cfg.lr)
+    batch = to_device(data, list(range(4)), "cpu", ("images", "intrinsics", "cam2ego", "occupancy"))
+
+    def step():
+        loss = focal_loss(model(batch["images"], batch["intrinsics"], batch["cam2ego"]), batch["occupancy"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    print(f"one pre-training step, batch 4 (forward, backward, AdamW): {median_ms(step):.1f} ms  (target <= 100 ms)")
+    points = frustum_points(cfg, batch["intrinsics"], batch["cam2ego"]).reshape(4, -1, 3)
+    features = torch.randn(*points.shape[:2], cfg.context_channels)
+    t_splat, t_cumsum = (
+        median_ms(lambda: splat(features, points, cfg)),
+        median_ms(lambda: cumsum_splat(features, points, cfg)),
+    )
+    ref = splat(features.double(), points.double(), cfg)
+    err = lambda out: float((out.double() - ref).abs().max() / ref.abs().max())  # noqa: E731
+    big = torch.empty(2**25)
+    t_copy = median_ms(lambda: big.clone()) / 1000
+    bandwidth = 2 * big.numel() * 4 / t_copy  # bytes read + written per second
+    moved = (features.numel() + 4 * cfg.grid_shape[1] * cfg.grid_shape[2] * cfg.context_channels) * 4
+    print(
+        f"splat of {points.shape[1]} x 4 frustum points, C = {cfg.context_channels}: index_add_ {t_splat:.2f} ms, "
+        f"cumsum trick {t_cumsum:.2f} ms (ratio {t_cumsum / t_splat:.1f}x); max relative error vs float64: "
+        f"index_add_ {err(splat(features, points, cfg)):.1e}, cumsum {err(cumsum_splat(features, points, cfg)):.1e}"
+    )
+    print(
+        f"memory-bound estimate: {moved / 1e6:.1f} MB moved at the measured copy bandwidth {bandwidth / 1e9:.1f} GB/s "
+        f"= {1000 * moved / bandwidth:.2f} ms; the splat takes {t_splat / (1000 * moved / bandwidth):.1f}x that"
+    )
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--demo", action="store_true", help="pre-train, fine-tune, evaluate; write figures and results.json")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--demo", action="store_true", help="pre-train, fine-tune, evaluate; write figures and results.json"
+    )
+    parser.add_argument("--experiment", choices=EXPERIMENTS, help="run one of the paper's experiments in miniature")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per experiment (default 3)")
+    parser.add_argument("--make-data", metavar="DIR", help="write the small dataset data_tiny/ into DIR")
+    parser.add_argument("--bench", action="store_true", help="time rendering, a training step and the splat")
     parser.add_argument("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
     parser.add_argument("--out", default=None, help="output folder (default runs/demo or runs/experiments)")
@@ -1708,8 +2072,24 @@ def main(argv=None):
             parser.error(f"--set {item}: {e}")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: CUDA is not available here; use --device cpu")
+    if args.seeds < 1:
+        parser.error(f"--seeds {args.seeds}: must be >= 1")
     if args.demo:
         run_demo(cfg, args.out or "runs/demo", args.device, args.workers)
+    elif args.experiment:
+        run_experiment(
+            args.experiment,
+            cfg,
+            1 if args.quick else args.seeds,
+            args.out or "runs/experiments",
+            args.device,
+            args.workers,
+        )
+    elif args.make_data:
+        make_data_tiny(args.make_data, cfg)
+        print(f"wrote {args.make_data}/scenes.npz and README.md")
+    elif args.bench:
+        run_bench(cfg)
     else:
         parser.print_help()
 
