@@ -437,11 +437,11 @@ def test_model_rejects_wrong_shapes_with_a_clear_message():
 def test_bad_config_values_raise_with_the_field_name():
     for kw, match in [
         (dict(voxel_size=(0.0, 1.0, 0.5)), "voxel_size"),
-        (dict(voxel_size=(0.7, 1.0, 0.5)), "whole number"),
+        (dict(voxel_size=(0.7, 1.0, 0.5)), "whole voxels"),
         (dict(future_frames=-1), "future_frames"),
         (dict(fused_keyframes=2), "odd"),
         (dict(image_size=(35, 64)), "divisible"),
-        (dict(decoder_channels=4), "C = C' \\* D"),
+        (dict(decoder_channels=4), "decoder_channels \\* D"),
         (dict(pc_range=(1, 0, 0, 0, 1, 1)), "pc_range"),
         (dict(label_fraction=0.0), "label_fraction"),
         (dict(batch_size=0), "batch_size"),

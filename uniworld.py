@@ -75,157 +75,109 @@ MAX_CARS_PER_LANE = 15  # the free slots for moving cars in the ego's lane (see 
 
 
 # ---- 1. Config -------------------------------------------------------------
-# One dataclass holds every knob. The defaults are the demo's. `validate` runs
-# on construction, so an impossible value fails here and not deep inside.
+# One dataclass holds every knob; the defaults are the demo's. It checks itself
+# on construction, so an impossible value fails here, not deep inside a run.
 
 
 @dataclass
 class Config:
-    # Grid, in the ego frame of the current keyframe.
-    pc_range: tuple = (-16.0, -16.0, -0.25, 16.0, 16.0, 3.75)
-    """(x_min, y_min, z_min, x_max, y_max, z_max), metres. z_min = -0.25 puts
-    the ground (z = 0) in the middle of the lowest voxel layer, not on a
-    boundary where rounding would decide its layer."""
-    voxel_size: tuple = (1.0, 1.0, 0.5)
-    """(x, y, z) voxel edge, metres; each range must hold whole voxels."""
-
+    # Grid, in the ego frame of the current keyframe. z_min = -0.25 puts the ground (z = 0) in the middle of a
+    # voxel layer, not on a boundary where rounding would pick its layer.
+    pc_range: tuple = (-16.0, -16.0, -0.25, 16.0, 16.0, 3.75)  # (x_min, y_min, z_min, x_max, y_max, z_max), m
+    voxel_size: tuple = (1.0, 1.0, 0.5)  # (x, y, z) edges, m; each range must hold a whole number of voxels
     # Time.
-    keyframe_dt: float = 0.5
-    """Seconds between keyframes (nuScenes: 2 Hz)."""
-    sweeps_between: int = 1
-    """LiDAR sweeps between two keyframes (nuScenes: 9), fused into labels."""
-    fused_keyframes: int = 3
-    """Keyframes fused into one occupancy label, centred on it (odd; paper: 3)."""
-    future_frames: int = 3
-    """Future keyframes predicted (F); T = 1 + F volumes per sample."""
-    keyframes_per_scene: int = 6
-    """Samples (keyframes) taken from one driving sequence."""
-
+    keyframe_dt: float = 0.5  # seconds between keyframes (nuScenes: 2 Hz)
+    sweeps_between: int = 1  # LiDAR sweeps between two keyframes, fused into the labels too (nuScenes: 9)
+    fused_keyframes: int = 3  # keyframes fused into one occupancy label, centred on it; odd (paper's best: 3)
+    future_frames: int = 3  # F: future keyframes predicted; a sample has T = 1 + F occupancy volumes
+    keyframes_per_scene: int = 6  # samples taken from one driving sequence
     # Sensors.
-    image_size: tuple = (36, 64)
-    """(height, width) pixels of every camera image (16:9 like nuScenes)."""
-    camera_fov: float = 70.0
-    """Horizontal field of view of the five non-back cameras, degrees."""
-    back_camera_fov: float = 110.0
-    """Horizontal field of view of the back camera, degrees."""
-    lidar_beams: int = 32
-    """Beams of the spinning LiDAR, spread over `lidar_elevation`."""
-    lidar_elevation: tuple = (10.0, -30.0)
-    """(top, bottom) beam elevation, degrees (nuScenes: about +10 .. -30)."""
-    lidar_azimuths: int = 256
-    """Firings per revolution."""
-    lidar_range: float = 40.0
-    """Returns farther than this are dropped, metres."""
-
+    image_size: tuple = (36, 64)  # (height, width) of every camera image, pixels (16:9 as nuScenes)
+    camera_fov: float = 70.0  # horizontal field of view of the five cameras other than the back one, degrees
+    back_camera_fov: float = 110.0  # horizontal field of view of the back camera, degrees
+    lidar_beams: int = 32  # beams of the spinning LiDAR, spread evenly over lidar_elevation
+    lidar_elevation: tuple = (10.0, -30.0)  # (top, bottom) beam elevation, degrees (nuScenes: about +10 .. -30)
+    lidar_azimuths: int = 256  # firings per revolution
+    lidar_range: float = 40.0  # returns farther than this are dropped, m
     # World.
-    moving_cars_per_lane: int = 13
-    """Moving cars per lane (four lanes, two each way) along the whole road."""
-
+    moving_cars_per_lane: int = 13  # in each of the four lanes, along the whole street (<= MAX_CARS_PER_LANE)
     # Model.
-    feature_stride: int = 4
-    """Image pixels per feature-map cell along each axis."""
-    depth_bins: tuple = (1.0, 25.0, 1.0)
-    """(min, max, step) metres along the camera z axis; Dd = (max - min) / step
-    bins, each represented by its centre depth."""
-    image_channels: int = 32
-    """Channels of the image encoder's trunk."""
-    context_channels: int = 24
-    """Channels C of the lifted features that are splatted into BEV."""
-    bev_width: int = 64
-    """Channels inside the BEV encoder."""
-    bev_channels: int = 64
-    """Channels C of the BEV encoder output; must equal decoder_channels * D."""
-    decoder_channels: int = 8
-    """C' of the paper's reshape C = C' * D (Sec. 3.1)."""
-
+    feature_stride: int = 4  # image pixels per feature-map cell, along each axis
+    depth_bins: tuple = (1.0, 25.0, 1.0)  # (min, max, step) along the camera z axis, m; a bin stands for its centre
+    image_channels: int = 32  # channels of the image encoder's trunk
+    context_channels: int = 24  # C: channels of the lifted image features that are splatted into BEV
+    bev_width: int = 64  # channels inside the BEV encoder
+    bev_channels: int = 64  # channels of the BEV encoder's output: decoder_channels * D (Sec. 3.1, C = C' * D)
+    decoder_channels: int = 8  # C': channels per height level once the decoder reshapes BEV into 3D
     # Training.
-    batch_size: int = 2
-    lr: float = 3e-3
-    """AdamW learning rate, for pre-training and fine-tuning."""
-    weight_decay: float = 1e-4
-    pretrain_steps: int = 500
-    finetune_steps: int = 50
-    pretrain_scenes: int = 16
-    """Unlabelled scenes (images + LiDAR) for pre-training."""
-    labelled_scenes: int = 8
-    """Scenes with human-style 3D labels for fine-tuning."""
-    eval_scenes: int = 4
-    """Held-out scenes, never trained on."""
-    label_fraction: float = 0.25
-    """The small fraction of labelled scenes used by the demo's low-label rows."""
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    seed: int = 0
-    """The one seed: scene seeds, weight init and batch order derive from it."""
+    batch_size: int = 2  # samples per step (on a CPU, 2 learns more per second than 4)
+    lr: float = 3e-3  # peak AdamW learning rate of the one-cycle schedule, for all training
+    weight_decay: float = 1e-4  # AdamW weight decay
+    pretrain_steps: int = 500  # optimizer steps of label-free pre-training
+    finetune_steps: int = 50  # optimizer steps of every fine-tuning run, scratch and pre-trained alike
+    pretrain_scenes: int = 16  # unlabelled scenes (images + LiDAR) for pre-training
+    labelled_scenes: int = 8  # scenes with 3D labels (semantic voxels, boxes) for fine-tuning
+    eval_scenes: int = 4  # held-out scenes that no training sees
+    label_fraction: float = 0.25  # the small share of the labelled scenes, for the demo's low-label rows
+    focal_alpha: float = 0.25  # alpha of the focal loss (Eq. 1): the weight of occupied voxels
+    focal_gamma: float = 2.0  # gamma of the focal loss (Eq. 1): how much easy voxels are down-weighted
+    seed: int = 0  # the one seed: scene seeds, weight initialisation and batch order derive from it
 
     def __post_init__(self):
-        self.validate()
+        def fail(name, rule):
+            raise ValueError(f"Config.{name} = {getattr(self, name)!r}: {rule}")
 
-    def validate(self):
-        def fail(name, allowed):
-            raise ValueError(f"Config.{name} = {getattr(self, name)!r}: {allowed}")
-
-        if len(self.pc_range) != 6 or any(self.pc_range[i] >= self.pc_range[i + 3] for i in range(3)):
-            fail("pc_range", "must be (x_min, y_min, z_min, x_max, y_max, z_max) with min < max")
-        if len(self.voxel_size) != 3 or min(self.voxel_size) <= 0:
-            fail("voxel_size", "must be three positive edge lengths in metres")
-        for i, axis in enumerate("xyz"):
-            n = (self.pc_range[i + 3] - self.pc_range[i]) / self.voxel_size[i]
-            if abs(n - round(n)) > 1e-6:
-                fail(
-                    "voxel_size",
-                    f"the {axis} range {self.pc_range[i + 3] - self.pc_range[i]} m is not a whole number of voxels",
-                )
-        for name in ("keyframe_dt", "camera_fov", "back_camera_fov", "lidar_range", "lr"):
-            if getattr(self, name) <= 0:
-                fail(name, "must be > 0")
-        if not (0 < self.camera_fov < 180 and 0 < self.back_camera_fov < 180):
-            fail("camera_fov", "fields of view must lie in (0, 180) degrees")
-        if self.moving_cars_per_lane > MAX_CARS_PER_LANE:
-            fail("moving_cars_per_lane", f"must be <= {MAX_CARS_PER_LANE}, the free slots of the ego's lane")
-        for name in ("sweeps_between", "future_frames", "pretrain_steps", "finetune_steps", "moving_cars_per_lane"):
-            if getattr(self, name) < 0:
-                fail(name, "must be >= 0")
-        for name in (
-            "keyframes_per_scene",
-            "lidar_beams",
-            "lidar_azimuths",
-            "feature_stride",
-            "image_channels",
-            "context_channels",
-            "decoder_channels",
-            "batch_size",
-            "pretrain_scenes",
-            "labelled_scenes",
-            "eval_scenes",
-        ):
-            if getattr(self, name) < 1:
-                fail(name, "must be >= 1")
-        if self.fused_keyframes < 1 or self.fused_keyframes % 2 == 0:
-            fail("fused_keyframes", "must be odd and >= 1 (the label window is centred on the keyframe)")
-        hgt, wid = self.image_size
-        if hgt < 1 or wid < 1 or hgt % self.feature_stride or wid % self.feature_stride:
+        one_plus = "keyframes_per_scene lidar_beams lidar_azimuths feature_stride image_channels context_channels"
+        checks = [  # (fields, test, rule)
+            ("keyframe_dt lidar_range lr", lambda v: v > 0, "must be > 0"),
+            ("camera_fov back_camera_fov", lambda v: 0 < v < 180, "must lie in (0, 180) degrees"),
+            (
+                "sweeps_between future_frames pretrain_steps finetune_steps weight_decay",
+                lambda v: v >= 0,
+                "must be >= 0",
+            ),
+            (
+                one_plus + " bev_width decoder_channels batch_size pretrain_scenes labelled_scenes eval_scenes",
+                lambda v: v >= 1,
+                "must be >= 1",
+            ),
+            ("fused_keyframes", lambda v: v >= 1 and v % 2 == 1, "must be odd and >= 1 (a window centred on t)"),
+            ("moving_cars_per_lane", lambda v: 0 <= v <= MAX_CARS_PER_LANE, f"must lie in [0, {MAX_CARS_PER_LANE}]"),
+            ("label_fraction", lambda v: 0 < v <= 1, "must lie in (0, 1]"),
+            ("focal_alpha", lambda v: 0 <= v <= 1, "must lie in [0, 1]; the paper's alpha = 2 is a typo for 0.25"),
+            ("focal_gamma", lambda v: v >= 0, "must be >= 0; the paper's gamma = 0.25 is a typo for 2"),
+        ]
+        for names, test, rule in checks:
+            for name in names.split():
+                if not test(getattr(self, name)):
+                    fail(name, rule)
+        lo, hi = np.array(self.pc_range[:3]), np.array(self.pc_range[3:])
+        if len(self.pc_range) != 6 or np.any(lo >= hi):
+            fail("pc_range", "must be (x_min, y_min, z_min, x_max, y_max, z_max) with every min < max")
+        size = np.array(self.voxel_size, float)
+        if size.shape != (3,) or size.min() <= 0 or np.abs((hi - lo) / size - np.round((hi - lo) / size)).max() > 1e-6:
+            ranges = " x ".join(f"{v:g}" for v in hi - lo)
+            fail("voxel_size", f"must be 3 positive edges that divide the ranges {ranges} m into whole voxels")
+        if min(self.image_size) < 1 or np.any(np.mod(self.image_size, self.feature_stride)):
             fail("image_size", f"must be positive and divisible by feature_stride = {self.feature_stride}")
+        if not self.pc_range[2] <= 0 < self.pc_range[5]:
+            fail("pc_range", "must hold the ground: z_min <= 0 < z_max")
         d0, d1, ds = self.depth_bins
-        if not (0 < d0 < d1 and ds > 0) or abs((d1 - d0) / ds - round((d1 - d0) / ds)) > 1e-6:
+        if not 0 < d0 < d1 or ds <= 0 or abs((d1 - d0) / ds - round((d1 - d0) / ds)) > 1e-6:
             fail("depth_bins", "must be (min, max, step) with 0 < min < max and a whole number of steps")
         if self.bev_channels != self.decoder_channels * self.grid_shape[0]:
-            fail(
-                "bev_channels",
-                f"must equal decoder_channels * D = {self.decoder_channels} * {self.grid_shape[0]} (C = C' * D)",
-            )
-        if not 0 < self.label_fraction <= 1:
-            fail("label_fraction", "must lie in (0, 1]")
-        if not 0 <= self.focal_alpha <= 1:
-            fail("focal_alpha", "must lie in [0, 1]; the paper's printed alpha = 2 is a typo for 0.25 (see focal_loss)")
-        if self.focal_gamma < 0:
-            fail("focal_gamma", "must be >= 0; the paper's printed gamma = 0.25 is a typo for 2 (see focal_loss)")
+            fail("bev_channels", f"must be decoder_channels * D = {self.decoder_channels} * {self.grid_shape[0]}")
 
     @property
     def grid_shape(self) -> tuple:
         """(D, H, W) = voxels along (z, y, x)."""
         n = [round((self.pc_range[i + 3] - self.pc_range[i]) / self.voxel_size[i]) for i in range(3)]
         return n[2], n[1], n[0]
+
+    @property
+    def ground_layer(self) -> int:
+        """Index of the voxel layer that holds the ground, z = 0."""
+        return math.floor(-self.pc_range[2] / self.voxel_size[2])
 
     @property
     def num_depth_bins(self) -> int:
@@ -428,12 +380,12 @@ def cast_rays(scene: Scene, t: float, origin: np.ndarray, dirs: np.ndarray):
             -dirs[:, :1] * sin + dirs[:, 1:2] * cos,
             np.broadcast_to(dirs[:, 2:3], (R, len(c))),
         ]  # x, y, z in every box's frame, each (R, K)
-        enter = []  # per axis, where the ray enters that axis' slab, (R, K)
+        enter, s_out = [], np.inf  # per axis, where the ray enters that axis' slab, (R, K); where it leaves the box
         for a in range(3):
             d = np.where(np.abs(d_loc[a]) < 1e-12, 1e-12, d_loc[a])
             t1, t2 = (-half[:, a] - o_loc[:, a]) / d, (half[:, a] - o_loc[:, a]) / d
             enter.append(np.minimum(t1, t2))
-            s_out = np.maximum(t1, t2) if a == 0 else np.minimum(s_out, np.maximum(t1, t2))
+            s_out = np.minimum(s_out, np.maximum(t1, t2))
         s_in = np.maximum(np.maximum(enter[0], enter[1]), enter[2])
         s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
         k = s_in.argmin(1)
@@ -614,15 +566,7 @@ def render_frame(scene: Scene, t: int, cfg: Config) -> dict:
 # standing in for human annotation.
 
 
-def fuse_lidar(
-    scene: Scene,
-    t: int,
-    cfg: Config,
-    num_keyframes: int | None = None,
-    frame: int | None = None,
-    cache: dict | None = None,
-    with_labels: bool = False,
-):
+def fuse_lidar(scene: Scene, t: int, cfg: Config, num_keyframes=None, frame=None, cache=None, with_labels=False):
     """LiDAR of `num_keyframes` keyframes centred on keyframe t, plus the sweeps
     between them, in the ego frame of keyframe `frame` (default t).
 
@@ -648,21 +592,14 @@ def fuse_lidar(
     return (points, np.concatenate(labels)) if with_labels else points
 
 
-def voxel_indices(points: np.ndarray, cfg: Config):
-    """Integer (ix, iy, iz) (P, 3) by floor indexing, and a mask of the points inside the grid."""
-    lo, size = np.array(cfg.pc_range[:3]), np.array(cfg.voxel_size)
-    D, H, W = cfg.grid_shape
-    idx = np.floor((points - lo) / size).astype(np.int64)  # floor, not truncation: -0.3 -> -1 is dropped
-    inside = np.all((idx >= 0) & (idx < [W, H, D]), axis=1)
-    return idx, inside
-
-
 def voxelize(points: np.ndarray, cfg: Config) -> np.ndarray:
     """Binary occupancy (D, H, W) of points (P, 3) in the ego frame; (Z, Y, X) order."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"voxelize expects points of shape (P, 3), got {points.shape}")
-    idx, inside = voxel_indices(points, cfg)
+    D, H, W = cfg.grid_shape
+    idx = np.floor((points - cfg.pc_range[:3]) / cfg.voxel_size).astype(np.int64)  # (P, 3) as (ix, iy, iz)
+    inside = np.all((idx >= 0) & (idx < [W, H, D]), axis=1)  # floor, not truncation: -0.3 is -1, dropped
     grid = np.zeros(cfg.grid_shape, bool)
     grid[idx[inside, 2], idx[inside, 1], idx[inside, 0]] = True
     return grid
@@ -672,9 +609,8 @@ def occupancy_targets(scene: Scene, t: int, cfg: Config, cache: dict | None = No
     """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes t, t+1,
     ..., t+F, every one in the ego frame of keyframe t."""
     cache = {} if cache is None else cache
-    return np.stack(
-        [voxelize(fuse_lidar(scene, t + k, cfg, frame=t, cache=cache), cfg) for k in range(1 + cfg.future_frames)]
-    )
+    frames = [fuse_lidar(scene, t + k, cfg, frame=t, cache=cache) for k in range(1 + cfg.future_frames)]
+    return np.stack([voxelize(points, cfg) for points in frames])
 
 
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
@@ -695,9 +631,8 @@ def label_grid(scene: Scene, tsec: float, frame_pose: np.ndarray, cfg: Config, m
     terrain); solids override it. `moving_only` keeps only moving boxes."""
     p = voxel_centers(cfg) @ frame_pose[:3, :3].T + frame_pose[:3, 3]  # (D, H, W, 3) world
     out = np.zeros(cfg.grid_shape, np.int64)
-    z_ground = math.floor(-cfg.pc_range[2] / cfg.voxel_size[2])  # the layer that holds z = 0
-    if not moving_only and 0 <= z_ground < out.shape[0]:
-        out[z_ground] = ground_class(scene, p[z_ground, ..., :2])
+    if not moving_only:
+        out[cfg.ground_layer] = ground_class(scene, p[cfg.ground_layer, ..., :2])
     reach = np.linalg.norm(np.array(cfg.pc_range[3:5]) - cfg.pc_range[:2]) / 2  # grid centre to corner
     grid_center = (frame_pose @ [*(np.add(cfg.pc_range[:3], cfg.pc_range[3:]) / 2), 1])[:2]
     centers = boxes_at(scene, tsec)
@@ -732,21 +667,15 @@ def moving_masks(scene: Scene, t: int, cfg: Config) -> np.ndarray:
     out: the road under a car is occupied whether or not the car is there."""
     pose = ego_pose(scene, t * cfg.keyframe_dt)
     now = label_grid(scene, t * cfg.keyframe_dt, pose, cfg, moving_only=True) > 0
-    masks = np.stack(
-        [
-            now | (label_grid(scene, (t + k) * cfg.keyframe_dt, pose, cfg, moving_only=True) > 0)
-            for k in range(1 + cfg.future_frames)
-        ]
-    )  # (T, D, H, W)
+    later = [label_grid(scene, (t + k) * cfg.keyframe_dt, pose, cfg, True) for k in range(1, 1 + cfg.future_frames)]
+    masks = np.stack([now] + [now | (m > 0) for m in later])  # (T, D, H, W)
     r, (_, H, W) = MOVING_MARGIN, cfg.grid_shape
     padded = np.pad(masks, ((0, 0), (0, 0), (r, r), (r, r)))
-    masks = np.any(
-        [padded[..., r + dy : r + dy + H, r + dx : r + dx + W] for dy in range(-r, r + 1) for dx in range(-r, r + 1)],
-        axis=0,
-    )
-    z_ground = math.floor(-cfg.pc_range[2] / cfg.voxel_size[2])
-    if 0 <= z_ground < masks.shape[1]:
-        masks[:, z_ground] = False
+    shifts = [
+        padded[..., r + dy : r + dy + H, r + dx : r + dx + W] for dy in range(-r, r + 1) for dx in range(-r, r + 1)
+    ]
+    masks = np.any(shifts, axis=0)
+    masks[:, cfg.ground_layer] = False
     return masks
 
 
@@ -838,6 +767,20 @@ def subset(data: dict, fraction: float) -> dict:
     scenes = list(dict.fromkeys(data["scene"].tolist()))
     keep = np.isin(data["scene"], scenes[: max(1, math.ceil(fraction * len(scenes) - 1e-9))])
     return {k: v[keep] for k, v in data.items()}
+
+
+def write_atomic(path: str, write):
+    """Write a file whole or not at all: write(tmp_path), then rename over `path`."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=os.path.splitext(path)[1])
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; results and checkpoints are ordinary files
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 # data_tiny/: a few sequences saved with every array, for the notebooks and
@@ -1186,9 +1129,8 @@ def semantic_loss(model, data, idx, device, weights):
     return F.cross_entropy(logits, batch["semantic"].long(), weight=weights.to(device))
 
 
-# ---- Detection: targets, loss, decoding, nuScenes-style scores --------------
-# CenterPoint in miniature: every vehicle is a peak on a BEV heatmap (a
-# Gaussian around its centre cell), and the box is regressed at that cell.
+# Detection, CenterPoint in miniature: every vehicle is a peak on a BEV heatmap
+# (a Gaussian around its centre cell), and its box is regressed at that cell.
 
 
 def detection_targets(boxes: np.ndarray, cfg: Config):
@@ -1203,16 +1145,13 @@ def detection_targets(boxes: np.ndarray, cfg: Config):
         for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
             fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
             ix, iy = int(math.floor(fx)), int(math.floor(fy))
-            heat[b] = np.maximum(
-                heat[b], np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / 2.0)
-            )  # sigma = 1 cell, 1 at the centre
+            gauss = np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / 2.0)  # sigma = 1 cell; exactly 1 at the centre
+            heat[b] = np.maximum(heat[b], gauss)
             reg[b, :, iy, ix] = [
                 fx - ix,
                 fy - iy,
                 z,
-                math.log(length),
-                math.log(width),
-                math.log(height),
+                *np.log([length, width, height]),
                 math.sin(yaw),
                 math.cos(yaw),
                 vx,
@@ -1261,9 +1200,7 @@ def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="tra
     """AdamW on `loss_fn(model, batch) -> scalar` for `steps` steps of
     cfg.batch_size samples (shuffled epochs). Returns the loss history."""
     model.to(device).train()
-    opt = torch.optim.AdamW(
-        model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True
-    )  # fused: one kernel
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
     n, order, history, start = len(data["images"]), [], [], time.time()
     gen = np.random.default_rng(cfg.seed)
@@ -1279,16 +1216,12 @@ def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="tra
         sched.step()
         history.append(loss.item())
         if log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
-            print(
-                f"  {name} step {step + 1:4d}/{steps}  loss {np.mean(history[-log_every:]):.4f}  {time.time() - start:5.1f}s",
-                flush=True,
-            )
+            loss_avg, seconds = np.mean(history[-log_every:]), time.time() - start
+            print(f"  {name} step {step + 1:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
     return history
 
 
-def pretrain(
-    cfg: Config, data: dict, device="cpu", steps: int | None = None, frames: int | None = None, loss=None, log_every=25
-):
+def pretrain(cfg: Config, data: dict, device="cpu", steps=None, frames=None, loss=None, log_every=25):
     """Label-free 4D occupancy pre-training (paper Sec. 3.2). `frames` limits
     the supervised horizons (1 = 3D pre-training of the current frame only,
     as Occ-BEV); `loss(logits, targets)` replaces the focal loss. Returns the
@@ -1311,15 +1244,7 @@ def pretrain(
     return model, history
 
 
-def finetune(
-    cfg: Config,
-    data: dict,
-    task: str = "semantic",
-    encoder_state: dict | None = None,
-    device="cpu",
-    steps: int | None = None,
-    log_every=25,
-):
+def finetune(cfg: Config, data: dict, task="semantic", encoder_state=None, device="cpu", steps=None, log_every=25):
     """Fine-tune on a downstream task from scratch (encoder_state None) or from
     a pre-trained encoder's state dict. Returns the model and its loss history."""
     if task not in ("semantic", "detection"):
@@ -1334,16 +1259,8 @@ def finetune(
         loss_fn = lambda m, d, i: semantic_loss(m, d, i, device, weights)  # noqa: E731
     else:
         model, loss_fn = TaskModel(encoder, CenterHead(cfg)), lambda m, d, i: detection_loss(m, d, i, device)  # noqa: E731
-    history = train(
-        model,
-        loss_fn,
-        data,
-        cfg.finetune_steps if steps is None else steps,
-        cfg,
-        device,
-        f"finetune {task} ({'pretrained' if encoder_state is not None else 'scratch'})",
-        log_every,
-    )
+    name = f"finetune {task} ({'scratch' if encoder_state is None else 'pretrained'})"
+    history = train(model, loss_fn, data, cfg.finetune_steps if steps is None else steps, cfg, device, name, log_every)
     return model, history
 
 
@@ -1353,7 +1270,7 @@ def load_state(module: nn.Module, state: dict, what: str):
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     shapes = [
-        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        f"{k}: {tuple(state[k].shape)} in the file, {tuple(own[k].shape)} here"
         for k in own
         if k in state and state[k].shape != own[k].shape
     ]
@@ -1364,6 +1281,22 @@ def load_state(module: nn.Module, state: dict, what: str):
             "(was it saved with another Config?)"
         )
     module.load_state_dict(state)
+
+
+def save_checkpoint(model: nn.Module, cfg: Config, path: str):
+    write_atomic(path, lambda p: torch.save({"config": dataclasses.asdict(cfg), "state": model.state_dict()}, p))
+
+
+def load_checkpoint(path: str, cfg: Config) -> UniWorld:
+    """A pre-trained UniWorld from `path`; raises if it does not fit `cfg`."""
+    model = UniWorld(cfg)
+    load_state(model, torch.load(path, map_location="cpu", weights_only=True)["state"], f"pre-training ({path})")
+    return model
+
+
+def encoder_state(model: nn.Module) -> dict:
+    """The weights that transfer: image encoder, view transform and BEV encoder."""
+    return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
 
 
 # ---- 9. Metrics -------------------------------------------------------------
@@ -1494,6 +1427,47 @@ def detection_metrics(preds: list, gts: list) -> dict:
     return dict(map=m_ap, nds=float(nds), ap={str(d): v for d, v in aps.items()}, **err)
 
 
+def fit_thresholds(model, data, device, samples=32) -> list:
+    """Per horizon, the probability threshold with the best IoU on (a slice of)
+    the *training* data; held-out scenes never choose it."""
+    part = {k: v[:samples] for k, v in data.items()}
+    prob = torch.sigmoid(predict(model, part, device)).numpy()
+    grid = np.arange(0.05, 0.95, 0.05)
+    return [
+        float(max(grid, key=lambda th: iou(prob[:, k] > th, part["occupancy"][:, k]))) for k in range(prob.shape[1])
+    ]
+
+
+def evaluate_pretraining(model, train_data, eval_data, device, frames=None) -> dict:
+    """Occupancy IoU per horizon on held-out scenes, over all voxels and over the
+    moving-object band, for the model and for two baselines: the static world
+    (the current target copied forward) and "all occupied". A model trained on
+    `frames` = 1 (3D) knows no future: its current prediction is held still."""
+    thresholds = fit_thresholds(model, train_data, device)
+    prob = torch.sigmoid(predict(model, eval_data, device)).numpy()  # (S, T, D, H, W)
+    if frames == 1:
+        prob, thresholds = np.repeat(prob[:, :1], prob.shape[1], 1), thresholds[:1] * prob.shape[1]
+    pred = prob > np.array(thresholds)[None, :, None, None, None]
+    occ = eval_data["occupancy"]
+    static = occupancy_metrics(np.repeat(occ[:, :1], occ.shape[1], 1), eval_data)
+    full = occupancy_metrics(np.ones_like(occ), eval_data)
+    return dict(
+        threshold=thresholds,
+        **occupancy_metrics(pred, eval_data),
+        static_world_iou=static["iou"],
+        static_world_iou_moving=static["iou_moving"],
+        full_iou_moving=full["iou_moving"],
+        prob=prob,
+    )
+
+
+def evaluate_finetuned(model, task, eval_data, device) -> dict:
+    out = predict(model, eval_data, device)
+    if task == "semantic":
+        return semantic_metrics(out.argmax(1).numpy(), eval_data["semantic"])
+    return detection_metrics(decode_boxes(out, model.encoder.cfg), list(eval_data["boxes"]))
+
+
 # ---- 10. Plots --------------------------------------------------------------
 # Bird's-eye views are drawn with x (forward) up and y (left) to the left, in
 # metres, so a plot reads like the view from above the car.
@@ -1516,13 +1490,15 @@ def semantic_bev(semantic: np.ndarray) -> np.ndarray:
 
 
 def draw_boxes(ax, boxes: np.ndarray, color="k"):
-    """Footprints of boxes (M, >=7) (x, y, z, l, w, h, yaw, ...) on a show_bev axis."""
+    """Footprints of boxes (M, >=7) (x, y, z, l, w, h, yaw, ...) on a show_bev axis, with a heading tick."""
+    limits = ax.get_xlim(), ax.get_ylim()
     for x, y, _, length, width, _, yaw in boxes[~np.isnan(boxes[:, 0]), :7]:
         c, s = math.cos(yaw), math.sin(yaw)
         corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [length / 2, width / 2]
         pts = corners @ [[c, s], [-s, c]] + [x, y]
         ax.plot(pts[:, 1], pts[:, 0], color=color, lw=1)
-        ax.plot([y, y + s * length / 2], [x, x + c * length / 2], color=color, lw=1)  # heading tick
+        ax.plot([y, y + s * length / 2], [x, x + c * length / 2], color=color, lw=1)
+    ax.set(xlim=limits[0], ylim=limits[1])  # boxes half outside the grid do not stretch the view
 
 
 def plot_cameras(images: np.ndarray, cfg: Config):
@@ -1533,7 +1509,7 @@ def plot_cameras(images: np.ndarray, cfg: Config):
     fig, axes = plt.subplots(2, 3, figsize=(12, 4.2))
     for ax, name in zip(axes.flat, ("front_left", "front", "front_right", "back_right", "back", "back_left")):
         img = images[names.index(name)]
-        ax.imshow(np.moveaxis(img, 0, -1) if img.dtype != np.uint8 else np.moveaxis(img, 0, -1))
+        ax.imshow(np.moveaxis(img, 0, -1))
         ax.set_title(name)
         ax.axis("off")
     fig.tight_layout()
@@ -1552,7 +1528,7 @@ def plot_occupancy(prob: np.ndarray, target: np.ndarray, cfg: Config, threshold=
         ("static world", np.repeat(target[:1], T, 0)),
     ]
     fig, axes = plt.subplots(3, T, figsize=(3 * T, 9), squeeze=False)
-    z0 = math.floor(-cfg.pc_range[2] / cfg.voxel_size[2]) + 1  # first layer above the ground
+    z0 = cfg.ground_layer + 1  # the first layer above the ground
     for r, (name, occ) in enumerate(rows):
         for k in range(T):
             show_bev(
@@ -1583,20 +1559,18 @@ def plot_losses(histories: dict):
     return fig
 
 
-# ---- 11. Demo, experiments, command line ------------------------------------
+def plot_detections(semantic: np.ndarray, boxes: np.ndarray, detections: np.ndarray, cfg: Config, min_score=0.3):
+    """The semantic target with the true boxes, and the detections over them."""
+    import matplotlib.pyplot as plt
 
-
-def write_atomic(path: str, write):
-    """Write a file whole or not at all: write(tmp_path), then rename over `path`."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.5))
+    show_bev(axes[0], semantic_bev(semantic), cfg, "semantic target, true boxes")
+    show_bev(axes[1], semantic_bev(semantic) * 0.4 + 0.6, cfg, f"detections (red, score > {min_score}) and truth")
+    for ax in axes:
+        draw_boxes(ax, boxes)
+    draw_boxes(axes[1], detections[detections[:, 9] > min_score], "red")
+    fig.tight_layout()
+    return fig
 
 
 def save_figure(fig, path):
@@ -1606,61 +1580,11 @@ def save_figure(fig, path):
     plt.close(fig)
 
 
-def save_checkpoint(model: nn.Module, cfg: Config, path: str):
-    write_atomic(path, lambda p: torch.save({"config": dataclasses.asdict(cfg), "state": model.state_dict()}, p))
-
-
-def load_checkpoint(path: str, cfg: Config) -> UniWorld:
-    """A pre-trained UniWorld from `path`; raises if it does not fit `cfg`."""
-    model = UniWorld(cfg)
-    load_state(model, torch.load(path, map_location="cpu", weights_only=True)["state"], f"pre-training ({path})")
-    return model
-
-
-def encoder_state(model: nn.Module) -> dict:
-    """The weights that transfer: image encoder, view transform and BEV encoder."""
-    return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
-
-
-def fit_thresholds(model, data, device, samples=32) -> list:
-    """Per horizon, the probability threshold with the best IoU on (a slice of)
-    the *training* data; held-out scenes never choose it."""
-    part = {k: v[:samples] for k, v in data.items()}
-    prob = torch.sigmoid(predict(model, part, device)).numpy()
-    grid = np.arange(0.05, 0.95, 0.05)
-    return [
-        float(max(grid, key=lambda th: iou(prob[:, k] > th, part["occupancy"][:, k]))) for k in range(prob.shape[1])
-    ]
-
-
-def evaluate_pretraining(model, train_data, eval_data, device) -> dict:
-    """Occupancy IoU (all voxels and moving ones) per horizon on held-out
-    scenes, for the model and for the static-world and all-empty baselines."""
-    thresholds = fit_thresholds(model, train_data, device)
-    prob = torch.sigmoid(predict(model, eval_data, device)).numpy()
-    pred = prob > np.array(thresholds)[None, :, None, None, None]
-    occ = eval_data["occupancy"]
-    static = occupancy_metrics(np.repeat(occ[:, :1], occ.shape[1], 1), eval_data)
-    full = occupancy_metrics(np.ones_like(occ), eval_data)
-    return dict(
-        threshold=thresholds,
-        **occupancy_metrics(pred, eval_data),
-        static_world_iou=static["iou"],
-        static_world_iou_moving=static["iou_moving"],
-        full_iou_moving=full["iou_moving"],
-        _prob=prob,
-    )
-
-
-def evaluate_finetuned(model, task, eval_data, device) -> dict:
-    out = predict(model, eval_data, device)
-    if task == "semantic":
-        return semantic_metrics(out.argmax(1).numpy(), eval_data["semantic"])
-    return detection_metrics(decode_boxes(out, model.encoder.cfg), list(eval_data["boxes"]))
+# ---- 11. Demo, experiments, command line ------------------------------------
 
 
 def quick(cfg: Config) -> Config:
-    """A tiny budget that exercises every step in seconds (tests, --quick)."""
+    """A tiny budget that runs every step in seconds (the tests, --quick); its numbers mean nothing."""
     return dataclasses.replace(
         cfg,
         pretrain_steps=4,
@@ -1669,89 +1593,68 @@ def quick(cfg: Config) -> Config:
         labelled_scenes=2,
         eval_scenes=1,
         keyframes_per_scene=2,
-        batch_size=2,
     )
 
 
-def print_table(res: dict, cfg: Config):
-    T = 1 + cfg.future_frames
-    p = res["pretrain"]
-    heads = "".join(f"{'now' if k == 0 else f'+{k * cfg.keyframe_dt:.1f}s':>8}" for k in range(T))
-    print(f"\nPre-training, {cfg.eval_scenes} held-out scenes        {heads}")
-    for name, key in [
-        ("occupancy IoU      4D model", "iou"),
-        ("                   static world", "static_world_iou"),
-        ("moving-object IoU  4D model", "iou_moving"),
-        ("                   static world", "static_world_iou_moving"),
-        ("                   all occupied", "full_iou_moving"),
-    ]:
-        print(f"  {name:<36}" + "".join(f"{v:8.3f}" for v in p[key]))
-    print(f"\nFine-tuning, {cfg.eval_scenes} held-out scenes     labels        scratch  pretrained    gain")
-    for task, key in (("finetune", "miou"), ("detection", "map"), ("detection", "nds")):
-        rows = res[task]
-        for frac in dict.fromkeys(r["label_fraction"] for r in rows):
-            a, b = (
-                next(r[key] for r in rows if r["label_fraction"] == frac and r["init"] == i)
-                for i in ("scratch", "pretrained")
-            )
-            name = {"miou": "semantic occupancy mIoU", "map": "detection mAP", "nds": "detection NDS"}[key]
-            print(f"  {name:<30} {frac:>6.0%} ({rows[0]['scenes'][str(frac)]} sc.)  {a:8.3f}  {b:10.3f}  {b - a:+7.3f}")
-    print()
-    for claim in res["claims"]:
-        print(("  holds:    " if claim["holds"] else "  FAILS:    ") + claim["text"])
+def fine_tune_and_score(cfg, lab, ev, fraction, task, state, device, log_every=0) -> dict:
+    model, history = finetune(cfg, subset(lab, fraction), task, state, device, log_every=log_every)
+    scenes = len(set(subset(lab, fraction)["scene"].tolist()))
+    init = "scratch" if state is None else "pretrained"
+    return dict(
+        init=init,
+        label_fraction=fraction,
+        scenes=scenes,
+        **evaluate_finetuned(model, task, ev, device),
+        loss=history,
+        model=model,
+    )
+
+
+def pair(rows, key, fraction):
+    """(scratch, pre-trained) values of `key` at `fraction`."""
+    return tuple(
+        next(r[key] for r in rows if r["label_fraction"] == fraction and r["init"] == i)
+        for i in ("scratch", "pretrained")
+    )
 
 
 def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
-    """The whole method on the toy: data, pre-training, fine-tuning, metrics,
-    figures and results.json in `out`."""
+    """The whole method on the toy, from rendering to results.json and figures in `out`."""
     start = time.time()
     print(
         f"UniWorld demo, seed {cfg.seed}: {cfg.pretrain_scenes} unlabelled, {cfg.labelled_scenes} labelled and "
-        f"{cfg.eval_scenes} held-out scenes of {cfg.keyframes_per_scene} keyframes"
+        f"{cfg.eval_scenes} held-out scenes, {cfg.keyframes_per_scene} keyframes each"
     )
     pre = build_dataset(cfg, scene_seeds(cfg, "pretrain"), ("occupancy",), workers)
     lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes"), workers)
     ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
-    print(f"  rendered the sensors and labels in {time.time() - start:.1f}s")
-    print("1) Label-free pre-training: images -> 4D occupancy (now and future), focal loss")
+    print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s")
+    print("1) Label-free pre-training: six images -> occupancy now and at the next keyframes (focal loss)")
     model, pre_loss = pretrain(cfg, pre, device)
     save_checkpoint(model, cfg, os.path.join(out, "uniworld_pretrained.pt"))
     occ = evaluate_pretraining(model, pre, ev, device)
-    prob = occ.pop("_prob")
-    print("2) Fine-tuning: the pre-trained encoder vs a fresh one, on few and on all labelled scenes")
-    rows, losses, state = (
-        {"semantic": [], "detection": []},
-        {"pre-training": {"4D occupancy": pre_loss}},
-        encoder_state(model),
-    )
-    for task, frac in [("semantic", cfg.label_fraction), ("semantic", 1.0), ("detection", cfg.label_fraction)]:
-        sub = subset(lab, frac)
-        for init in ("scratch", "pretrained"):
-            ft, history = finetune(cfg, sub, task, state if init == "pretrained" else None, device)
-            rows[task].append(dict(init=init, label_fraction=frac, **evaluate_finetuned(ft, task, ev, device)))
-            losses.setdefault(task, {})[f"{init}, {frac:.0%}"] = history
-    scenes = {str(f): len(set(subset(lab, f)["scene"].tolist())) for f in (cfg.label_fraction, 1.0)}
-    for r in rows["semantic"] + rows["detection"]:
-        r["scenes"] = scenes
+    prob = occ.pop("prob")
+    print("2) Fine-tuning a fresh encoder (scratch) and the pre-trained one, on few and on all labelled scenes")
+    rows = {"semantic": [], "detection": []}
+    for task, fraction in [("semantic", cfg.label_fraction), ("semantic", 1.0), ("detection", cfg.label_fraction)]:
+        for state in (None, encoder_state(model)):
+            rows[task].append(fine_tune_and_score(cfg, lab, ev, fraction, task, state, device, log_every=25))
+    detector = rows["detection"][-1].pop("model")
+    losses = {"pre-training": {"4D occupancy": pre_loss}}
+    for task, runs in rows.items():
+        losses[task] = {f"{r['init']}, {r['label_fraction']:.0%}": r.pop("loss") for r in runs}
+        [r.pop("model", None) for r in runs]
 
-    def gain(task, key):
-        a, b = (
-            next(r[key] for r in rows[task] if r["label_fraction"] == cfg.label_fraction and r["init"] == i)
-            for i in ("scratch", "pretrained")
-        )
-        return b > a, f"{b:.3f} vs {a:.3f}"
-
-    last = cfg.future_frames
+    f, last = cfg.label_fraction, cfg.future_frames
+    (s0, s1), (d0, d1) = pair(rows["semantic"], "miou", f), pair(rows["detection"], "map", f)
+    m1, m0 = occ["iou_moving"][last], occ["static_world_iou_moving"][last]
     claims = [
+        (s1 > s0, f"pre-trained beats scratch on semantic occupancy mIoU at {f:.0%} labels ({s1:.3f} vs {s0:.3f})"),
+        (d1 > d0, f"pre-trained beats scratch on detection mAP at {f:.0%} labels ({d1:.3f} vs {d0:.3f})"),
         (
-            *gain("semantic", "miou"),
-            f"pre-trained beats scratch on semantic occupancy mIoU at {cfg.label_fraction:.0%} labels",
-        ),
-        (*gain("detection", "map"), f"pre-trained beats scratch on detection mAP at {cfg.label_fraction:.0%} labels"),
-        (
-            occ["iou_moving"][last] > occ["static_world_iou_moving"][last],
-            f"{occ['iou_moving'][last]:.3f} vs {occ['static_world_iou_moving'][last]:.3f}",
-            f"the 4D model beats the static world on moving objects at +{last * cfg.keyframe_dt:.1f} s",
+            m1 > m0,
+            f"the 4D model beats the static world on moving objects at +{last * cfg.keyframe_dt:.1f} s"
+            f" ({m1:.3f} vs {m0:.3f})",
         ),
     ]
     res = dict(
@@ -1761,226 +1664,261 @@ def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
         pretrain=dict(loss=pre_loss, **occ),
         finetune=rows["semantic"],
         detection=rows["detection"],
-        claims=[dict(holds=bool(h), text=f"{t} ({v})") for h, v, t in claims],
+        claims=[dict(holds=bool(h), claim=text) for h, text in claims],
     )
-    print_table(res, cfg)
+    print_demo(res, cfg)
 
     i = 0  # figures of the first held-out sample
     save_figure(plot_cameras(ev["images"][i], cfg), os.path.join(out, "cameras.png"))
     save_figure(plot_occupancy(prob[i], ev["occupancy"][i], cfg, occ["threshold"]), os.path.join(out, "occupancy.png"))
     save_figure(plot_losses(losses), os.path.join(out, "losses.png"))
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.5))
-    show_bev(axes[0], semantic_bev(ev["semantic"][i]), cfg, "semantic target and true boxes")
-    draw_boxes(axes[0], ev["boxes"][i])
-    show_bev(axes[1], semantic_bev(ev["semantic"][i]) * 0.4 + 0.6, cfg, "detections (red) vs truth (black)")
-    draw_boxes(axes[1], ev["boxes"][i])
-    det = decode_boxes(predict(ft, {k: v[i : i + 1] for k, v in ev.items()}, device), cfg)[0]
-    draw_boxes(axes[1], det[det[:, 9] > 0.3], "red")
-    fig.tight_layout()
-    save_figure(fig, os.path.join(out, "bev.png"))
+    detections = decode_boxes(predict(detector, {k: v[i : i + 1] for k, v in ev.items()}, device), cfg)[0]
+    save_figure(plot_detections(ev["semantic"][i], ev["boxes"][i], detections, cfg), os.path.join(out, "bev.png"))
     res["seconds"] = round(time.time() - start, 1)
     write_atomic(os.path.join(out, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
-    print(f"\nwrote results.json, figures and the pre-trained checkpoint to {out}/ in {res['seconds']:.0f}s")
+    print(f"\nwrote results.json, four figures and the pre-trained checkpoint to {out}/ in {res['seconds']:.0f}s")
     return res
 
 
-# The paper's experiments in miniature. Each runs `seeds` seeds, prints a
-# table, and writes DIR/NAME/results.json (every number) and DIR/NAME/NAME.png.
+def print_demo(res: dict, cfg: Config):
+    p, f = res["pretrain"], cfg.label_fraction
+    heads = "".join(f"{'now' if k == 0 else f'+{k * cfg.keyframe_dt:.1f}s':>8}" for k in range(1 + cfg.future_frames))
+    print(f"\nPre-training, on {cfg.eval_scenes} held-out scenes{heads}")
+    for name, key in [
+        ("occupancy IoU      4D model", "iou"),
+        ("                   static world", "static_world_iou"),
+        ("moving-object IoU  4D model", "iou_moving"),
+        ("                   static world", "static_world_iou_moving"),
+        ("                   all occupied", "full_iou_moving"),
+    ]:
+        print(f"  {name:<32}" + "".join(f"{v:8.3f}" for v in p[key]))
+    print(f"\nFine-tuning, on {cfg.eval_scenes} held-out scenes   labels     scratch  pre-trained    gain")
+    for task, key, name in [
+        ("finetune", "miou", "semantic occupancy mIoU"),
+        ("detection", "map", "detection mAP"),
+        ("detection", "nds", "detection NDS"),
+    ]:
+        for fraction in dict.fromkeys(r["label_fraction"] for r in res[task]):
+            a, b = pair(res[task], key, fraction)
+            scenes = res[task][0]["scenes"] if fraction == f else res["finetune"][-1]["scenes"]
+            print(f"  {name:<26} {fraction:>5.0%} ({scenes} sc.) {a:9.3f} {b:11.3f} {b - a:+9.3f}")
+    print()
+    for c in res["claims"]:
+        print(("  holds:  " if c["holds"] else "  FAILS:  ") + c["claim"])
+
+
+# The paper's experiments in miniature. Each arm is pre-trained (or not) and
+# fine-tuned on both tasks; every number of every seed goes to
+# DIR/NAME/results.json with its mean and std over seeds, a plot to NAME.png.
 EXPERIMENTS = ("label-efficiency", "fusion-frames", "3d-vs-4d", "loss")
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
 
 
-def downstream(cfg, lab, ev, state, fractions, device) -> dict:
-    """Fine-tune both tasks at every label fraction: {task: {fraction: metric}}."""
-    out = {"semantic mIoU": {}, "detection mAP": {}, "detection NDS": {}}
-    for frac in fractions:
-        sub = subset(lab, frac)
-        for task in ("semantic", "detection"):
-            m = evaluate_finetuned(finetune(cfg, sub, task, state, device, log_every=0)[0], task, ev, device)
-            if task == "semantic":
-                out["semantic mIoU"][str(frac)] = m["miou"]
-            else:
-                out["detection mAP"][str(frac)], out["detection NDS"][str(frac)] = m["map"], m["nds"]
-    return out
+def experiment_arms(name: str, cfg: Config) -> list:
+    """(label, pre-training config or None for none, pretrain() keywords) of each arm."""
+    bce = lambda x, t: focal_terms(x, t, 0.5, 0.0)  # = BCE / 2, and Adam's steps do not see the factor
+    arms = {
+        "label-efficiency": [("3D pre-training", cfg, dict(frames=1)), ("4D pre-training", cfg, {})],
+        "fusion-frames": [(f"{n} keyframes", dataclasses.replace(cfg, fused_keyframes=n), {}) for n in (1, 3, 5)],
+        "loss": [("focal loss", cfg, {}), ("plain BCE", cfg, dict(loss=bce))],
+    }
+    arms["3d-vs-4d"] = arms["label-efficiency"]
+    return [("no pre-training", None, {})] + arms[name]
 
 
-def label_density(data: dict) -> dict:
-    """How full fused labels are, and how much moving cars smear: the share of
-    the labels' occupied voxels (above ground) on moving objects that lies
-    outside the objects' true boxes at that keyframe."""
-    occ, z0 = data["occupancy"][:, 0], math.floor(-Config().pc_range[2] / Config().voxel_size[2]) + 1
-    near_moving = np.zeros_like(data["moving"][:, 0])  # voxels within 3 m of a moving car
-    for dy in range(-3, 4):
-        near_moving |= np.roll(data["moving"][:, 0], dy, axis=2)
-    on = occ[:, z0:] & near_moving[:, z0:]
-    return dict(
-        occupied_fraction=float(occ.mean()), smear=float((on & ~data["moving"][:, 0, z0:]).sum() / max(on.sum(), 1))
-    )
+def label_stats(cfg: Config, data: dict, samples=24) -> dict:
+    """How full fused labels are, and how much they smear: the share of the
+    occupied voxels near moving cars (the moving-IoU band) that lie outside
+    the cars' boxes at the keyframe."""
+    near = outside = 0
+    for seed, t, occ in list(zip(data["scene"], data["keyframe"], data["occupancy"][:, 0]))[:samples]:
+        scene, tsec = make_scene(cfg, int(seed)), t * cfg.keyframe_dt
+        band = moving_masks(scene, int(t), cfg)[0] & occ
+        near += band.sum()
+        outside += (band & (label_grid(scene, tsec, ego_pose(scene, tsec), cfg, True) == 0)).sum()
+    return dict(label_density=float(data["occupancy"][:, 0].mean()), label_smear=float(outside / max(near, 1)))
 
 
 def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", workers: int = 2) -> dict:
-    if name not in EXPERIMENTS:
-        raise ValueError(f"--experiment {name!r}: choose one of {', '.join(EXPERIMENTS)}")
-    start, runs = time.time(), []
+    start, runs, typo_losses = time.time(), [], []
+    fractions = FRACTIONS if name == "label-efficiency" else (cfg.label_fraction,)
     for s in range(seeds):
         c = dataclasses.replace(cfg, seed=cfg.seed + s)
-        print(f"{name}: seed {c.seed} ({s + 1}/{seeds})", flush=True)
+        print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
         lab = build_dataset(c, scene_seeds(c, "labelled"), ("semantic", "boxes"), workers)
         ev = build_dataset(c, scene_seeds(c, "eval"), LABELS, workers)
-        pre = build_dataset(c, scene_seeds(c, "pretrain"), ("occupancy",), workers)
-        fr = [c.label_fraction]
-        run = dict(seed=c.seed, variants={})
-        if name == "label-efficiency":
-            run["variants"]["scratch"] = downstream(c, lab, ev, None, FRACTIONS, device)
-            for label, frames in (("3D pre-training", 1), ("4D pre-training", None)):
-                state = encoder_state(pretrain(c, pre, device, frames=frames, log_every=0)[0])
-                run["variants"][label] = downstream(c, lab, ev, state, FRACTIONS, device)
-        elif name == "fusion-frames":
-            run["variants"]["no pre-training"] = downstream(c, lab, ev, None, fr, device)
-            for n in (1, 3, 5):
-                cn = dataclasses.replace(c, fused_keyframes=n)
-                pre_n = build_dataset(cn, scene_seeds(cn, "pretrain"), ("occupancy",), workers)
-                ev_n = build_dataset(cn, scene_seeds(cn, "eval")[:2], ("occupancy", "moving"), workers)
-                state = encoder_state(pretrain(cn, pre_n, device, log_every=0)[0])
-                run["variants"][f"{n} keyframes"] = dict(
-                    **downstream(c, lab, ev, state, fr, device), **label_density(ev_n)
+        run, pools = {}, {}
+        for label, pc, kw in experiment_arms(name, c):
+            arm, state = run.setdefault(label, {}), None
+            if pc is not None:
+                if pc.fused_keyframes not in pools:
+                    pools[pc.fused_keyframes] = build_dataset(pc, scene_seeds(pc, "pretrain"), ("occupancy",), workers)
+                pre = pools[pc.fused_keyframes]
+                model, arm["loss"] = pretrain(pc, pre, device, log_every=0, **kw)
+                occ = evaluate_pretraining(model, pre, ev, device, frames=kw.get("frames"))
+                arm.update(
+                    iou=occ["iou"], iou_moving=occ["iou_moving"], static_world_iou_moving=occ["static_world_iou_moving"]
                 )
-        elif name == "3d-vs-4d":
-            run["variants"]["no pre-training"] = downstream(c, lab, ev, None, fr, device)
-            for label, frames in (("3D (current frame)", 1), ("4D (current + future)", None)):
-                model = pretrain(c, pre, device, frames=frames, log_every=0)[0]
-                occ = evaluate_pretraining(model, pre, ev, device)
-                if frames == 1:  # a 3D model knows no future: its forecast is its current prediction, held still
-                    prob = occ.pop("_prob")[:, :1].repeat(c.future_frames + 1, 1)
-                    occ.update(occupancy_metrics(prob > occ["threshold"][0], ev))
-                occ.pop("_prob", None)
-                run["variants"][label] = dict(
-                    **downstream(c, lab, ev, encoder_state(model), fr, device),
-                    iou=occ["iou"],
-                    iou_moving=occ["iou_moving"],
-                )
-            run["static_world_iou_moving"] = occ["static_world_iou_moving"]
-        else:  # loss
-            run["variants"]["no pre-training"] = downstream(c, lab, ev, None, fr, device)
-            for label, loss in (("focal (0.25, 2)", None), ("BCE", lambda x, t: focal_terms(x, t, 0.5, 0.0))):
-                model, history = pretrain(c, pre, device, loss=loss, log_every=0)
-                occ = evaluate_pretraining(model, pre, ev, device)
-                run["variants"][label] = dict(
-                    **downstream(c, lab, ev, encoder_state(model), fr, device),
-                    iou=occ["iou"],
-                    iou_moving=occ["iou_moving"],
-                    loss=history,
-                )
-            steps = max(c.pretrain_steps // 5, 2)  # the paper's printed values, briefly: the loss runs away
-            history = pretrain(c, pre, device, steps, loss=lambda x, t: focal_terms(x, t, 2.0, 0.25), log_every=0)[1]
-            run["paper_printed_alpha2_gamma025_loss"] = history
+                arm.update(label_stats(pc, pre) if name == "fusion-frames" else {})
+                state = encoder_state(model)
+            for fraction in fractions:
+                for task, keys in (("semantic", ("miou",)), ("detection", ("map", "nds"))):
+                    r = fine_tune_and_score(c, lab, ev, fraction, task, state, device)
+                    for key in keys:
+                        arm.setdefault(f"{task} {key}", {})[str(fraction)] = r[key]
+            print(
+                f"  {label}: "
+                + ", ".join(f"{k} {v[str(fractions[0])]:.3f}" for k, v in arm.items() if isinstance(v, dict)),
+                flush=True,
+            )
+        if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
+            typo = lambda x, t: focal_terms(x, t, 2.0, 0.25)
+            steps = max(c.pretrain_steps // 5, 2)
+            typo_losses.append(pretrain(c, pools[c.fused_keyframes], device, steps, loss=typo, log_every=0)[1])
         runs.append(run)
+    summary = {
+        label: {k: summarize([r[label][k] for r in runs]) for k in arm if k != "loss"} for label, arm in run.items()
+    }
     res = dict(
         experiment=name,
         seeds=seeds,
         seconds=round(time.time() - start, 1),
         config=dataclasses.asdict(cfg),
+        summary=summary,
+        claims=experiment_claims(name, summary, cfg, typo_losses),
         runs=runs,
-        summary=summarize(runs),
+        printed_alpha2_gamma025_loss=typo_losses,
     )
-    print_summary(name, res["summary"])
+    print(f"\n{name}, mean +- std over {seeds} seed(s), held-out scenes:")
+    for label, metrics in summary.items():
+        for metric, values in metrics.items():
+            if metric.startswith("static"):
+                continue
+            cells = "  ".join(f"{k}: {m:.3f}+-{sd:.3f}" if k else f"{m:.3f}+-{sd:.3f}" for k, (m, sd) in values.items())
+            print(f"  {label:<32} {metric:<24} {cells}")
+    for c in res["claims"]:
+        print(("  holds:  " if c["holds"] else "  FAILS:  ") + c["claim"])
     folder = os.path.join(out, name)
-    save_figure(plot_experiment(name, res), os.path.join(folder, f"{name}.png"))
+    save_figure(plot_experiment(res), os.path.join(folder, f"{name}.png"))
     write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
     print(f"wrote {folder}/results.json and {name}.png in {res['seconds']:.0f}s")
     return res
 
 
-def summarize(runs: list) -> dict:
-    """Mean and std over seeds of every scalar (or per-fraction) number."""
-    out = {}
-    for variant in runs[0]["variants"]:
-        for metric, value in runs[0]["variants"][variant].items():
-            if metric == "loss":
-                continue
-            keys = value.keys() if isinstance(value, dict) else range(len(value)) if isinstance(value, list) else [None]
-            for k in keys:
-                vals = [
-                    r["variants"][variant][metric] if k is None else r["variants"][variant][metric][k] for r in runs
-                ]
-                out.setdefault(variant, {}).setdefault(metric, {})[str(k)] = (float(np.mean(vals)), float(np.std(vals)))
-    return out
+def summarize(values: list) -> dict:
+    """Mean and std over seeds: {key: (mean, std)}, key = fraction, horizon index, or '' for a scalar."""
+    if isinstance(values[0], dict):
+        return {k: (float(np.mean([v[k] for v in values])), float(np.std([v[k] for v in values]))) for k in values[0]}
+    if isinstance(values[0], list):
+        return {str(k): (float(np.mean(col)), float(np.std(col))) for k, col in enumerate(zip(*values))}
+    return {"": (float(np.mean(values)), float(np.std(values)))}
 
 
-def print_summary(name: str, summary: dict):
-    print(f"\n{name}: mean +- std over seeds")
-    for variant, metrics in summary.items():
-        for metric, values in metrics.items():
-            cells = "  ".join(f"{'' if k == 'None' else k + ': '}{m:.3f}+-{s:.3f}" for k, (m, s) in values.items())
-            print(f"  {variant:<24} {metric:<18} {cells}")
+def experiment_claims(name: str, summary: dict, cfg: Config, typo_losses: list) -> list:
+    """The paper's claim(s) for the experiment, checked on the means."""
+    m = lambda arm, metric, key: summary[arm][metric][str(key)][0]  # noqa: E731
+    f, last, claims = str(cfg.label_fraction), str(cfg.future_frames), []
+    if name == "label-efficiency":
+        full = m("no pre-training", "semantic miou", 1.0)
+        curve = [m("4D pre-training", "semantic miou", fr) for fr in FRACTIONS]
+        match = next((fr for fr, v in zip(FRACTIONS, curve) if v >= full), None)
+        claims.append(
+            (
+                match is not None and match < 1,
+                f"4D pre-training matches scratch's 100%-label mIoU ({full:.3f})"
+                f" with {'no fraction' if match is None else f'{match:.1%}'} of the labels (paper: 75%)",
+            )
+        )
+        for metric in ("semantic miou", "detection map"):
+            gains = [m("4D pre-training", metric, fr) - m("no pre-training", metric, fr) for fr in FRACTIONS]
+            claims.append(
+                (
+                    min(gains) > 0,
+                    f"4D pre-training beats scratch on {metric} at every label fraction "
+                    f"(gains {', '.join(f'{g:+.3f}' for g in gains)})",
+                )
+            )
+    elif name == "fusion-frames":
+        for metric in ("detection map", "semantic miou"):
+            one, three, five = (m(f"{n} keyframes", metric, f) for n in (1, 3, 5))
+            claims.append((three > one, f"3 fused keyframes beat 1 on {metric} ({three:.3f} vs {one:.3f})"))
+            claims.append((five < three, f"5 fused keyframes are worse than 3 on {metric} ({five:.3f} vs {three:.3f})"))
+    elif name == "3d-vs-4d":
+        a, b = m("4D pre-training", "iou_moving", last), m("3D pre-training", "iou_moving", last)
+        claims.append(
+            (
+                a > b,
+                f"4D beats 3D pre-training on moving objects at +{int(last) * cfg.keyframe_dt:.1f} s "
+                f"({a:.3f} vs {b:.3f})",
+            )
+        )
+        a, b = m("4D pre-training", "detection map", f), m("3D pre-training", "detection map", f)
+        claims.append((a < b, f"4D pre-training is (slightly) worse than 3D at detection mAP ({a:.3f} vs {b:.3f})"))
+    else:
+        a, b = m("focal loss", "semantic miou", f), m("plain BCE", "semantic miou", f)
+        claims.append((a > b, f"focal loss pre-training beats plain BCE downstream (mIoU {a:.3f} vs {b:.3f})"))
+        first, final = np.mean([h[0] for h in typo_losses]), np.mean([h[-1] for h in typo_losses])
+        claims.append(
+            (
+                final < min(0, first),
+                f"with the printed alpha = 2, gamma = 0.25 the loss is unbounded below: "
+                f"{first:.3f} at the first step, {final:.3f} after {len(typo_losses[0])}",
+            )
+        )
+    return [dict(holds=bool(h), claim=text) for h, text in claims]
 
 
-def plot_experiment(name: str, res: dict):
+def plot_experiment(res: dict):
+    """Downstream mIoU and mAP per arm (against label fraction for label-efficiency), and one panel
+    particular to the experiment."""
     import matplotlib.pyplot as plt
 
-    summary = res["summary"]
-    metrics = ["semantic mIoU", "detection mAP"]
-    fig, axes = plt.subplots(1, 3 if name != "label-efficiency" else 2, figsize=(13, 3.8))
-    for ax, metric in zip(axes, metrics):
-        for i, (variant, values) in enumerate(summary.items()):
-            m = values[metric]
+    name, summary = res["experiment"], res["summary"]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    for ax, metric in zip(axes, ("semantic miou", "detection map")):
+        for i, (label, metrics) in enumerate(summary.items()):
+            keys, (mean, std) = list(metrics[metric]), zip(*metrics[metric].values())
             if name == "label-efficiency":
-                f = [float(k) for k in m]
-                ax.errorbar(
-                    f, [v[0] for v in m.values()], [v[1] for v in m.values()], label=variant, marker="o", capsize=3
-                )
-                ax.set(xscale="log", xticks=f, xticklabels=[f"{x:.0%}" for x in f], xlabel="labelled scenes used")
+                ax.errorbar([float(k) for k in keys], mean, std, label=label, marker="o", capsize=3)
+                ax.set(xscale="log", xticks=FRACTIONS, xticklabels=[f"{x:.1%}" for x in FRACTIONS], xlabel="labels")
             else:
-                ((mean, std),) = m.values()
-                ax.bar(i, mean, yerr=std, capsize=3, label=variant)
+                ax.bar(i, mean[0], yerr=std[0], capsize=3, label=label)
                 ax.set_xticks([])
-        ax.set(title=metric, ylabel=metric)
+        ax.set(title=f"{metric} (held-out)")
         ax.legend(fontsize=7)
-    if name != "label-efficiency":
-        ax = axes[2]
-        key = {"fusion-frames": "smear", "3d-vs-4d": "iou_moving", "loss": "iou"}[name]
-        for variant, values in summary.items():
-            if key in values:
-                v = values[key]
-                ax.errorbar(
-                    range(len(v)),
-                    [a for a, _ in v.values()],
-                    [b for _, b in v.values()],
-                    marker="o",
-                    label=variant,
-                    capsize=3,
-                )
-        if name == "loss":
-            ax2 = ax.twinx()
-            ax2.plot(np.mean([r["paper_printed_alpha2_gamma025_loss"] for r in res["runs"]], 0), "r", lw=1)
-            ax2.set_ylabel("loss with alpha = 2, gamma = 0.25", color="r")
-        ax.set(
-            title={
-                "smear": "label smear on moving cars",
-                "iou_moving": "moving-object IoU per horizon",
-                "iou": "occupancy IoU per horizon",
-            }[key]
-        )
-        ax.legend(fontsize=7)
-    fig.suptitle(f"{name} ({res['seeds']} seeds, held-out scenes)")
+    ax = axes[2]
+    for label, metrics in summary.items():
+        key = {"fusion-frames": "label_smear", "loss": "iou"}.get(name, "iou_moving")
+        if key in metrics:
+            keys, (mean, std) = list(metrics[key]), zip(*metrics[key].values())
+            ax.errorbar([int(k) if k else 0 for k in keys], mean, std, label=label, marker="o", capsize=3)
+    if name == "loss":
+        typo = np.mean(res["printed_alpha2_gamma025_loss"], 0)
+        ax2 = ax.twinx()
+        ax2.plot(np.linspace(0, len(mean) - 1, len(typo)), typo, "r:", label="loss with alpha 2, gamma 0.25")
+        ax2.legend(fontsize=7, loc="lower left")
+    ax.set(
+        title={"fusion-frames": "label smear on moving cars", "loss": "occupancy IoU per horizon"}.get(
+            name, "moving-object IoU per horizon"
+        ),
+        xlabel="arm" if name == "fusion-frames" else "horizon",
+    )
+    ax.legend(fontsize=7)
+    fig.suptitle(f"{name}, {res['seeds']} seed(s)")
     fig.tight_layout()
     return fig
 
 
 def cumsum_splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Tensor:
-    """The original LSS "cumsum trick", kept only to compare with `splat` in
-    the benchmark: sort points by cell, cumulative-sum their features, keep
-    the last sum of every cell and difference consecutive ones."""
+    """The original LSS "cumsum trick", kept only to time against `splat`: sort
+    the points by cell, cumulative-sum their features, keep each cell's last
+    sum and subtract the previous cell's."""
     B, P, C = features.shape
     D, H, W = cfg.grid_shape
     idx = torch.floor((points - torch.tensor(cfg.pc_range[:3])) / torch.tensor(cfg.voxel_size)).long()
     keep = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
-    ranks = ((torch.arange(B)[:, None] * H + idx[..., 1]) * W + idx[..., 0])[keep]
-    x, order = features[keep], None
-    ranks, order = ranks.sort()
-    x = x[order].cumsum(0)
+    ranks, order = ((torch.arange(B)[:, None] * H + idx[..., 1]) * W + idx[..., 0])[keep].sort()
+    x = features[keep][order].cumsum(0)
     last = torch.ones_like(ranks, dtype=torch.bool)
     last[:-1] = ranks[1:] != ranks[:-1]
     x, ranks = x[last], ranks[last]
@@ -1988,10 +1926,22 @@ def cumsum_splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> t
     return features.new_zeros(B * H * W, C).index_copy_(0, ranks, x).view(B, H, W, C).permute(0, 3, 1, 2)
 
 
-def run_bench(cfg: Config):
-    """Speed of the parts that set the demo's time, as medians of repeats."""
+def training_step(model, b, cfg):
+    opt = torch.optim.AdamW(model.parameters(), cfg.lr, fused=True)
 
-    def median_ms(fn, repeats=9):
+    def step():
+        loss = focal_loss(model(b["images"], b["intrinsics"], b["cam2ego"]), b["occupancy"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def run_bench(cfg: Config):
+    """The speed of what sets the demo's time, as medians of repeats."""
+
+    def ms(fn, repeats=9):
         fn()
         times = []
         for _ in range(repeats):
@@ -2000,80 +1950,77 @@ def run_bench(cfg: Config):
             times.append(time.perf_counter() - t0)
         return 1000 * float(np.median(times))
 
-    scene = make_scene(cfg, 0)
-    frames = iter(range(1000))
+    scene, frames = make_scene(cfg, 0), iter(range(1000))
     print(
-        f"render one keyframe (6 images {cfg.image_size[0]}x{cfg.image_size[1]} + LiDAR): "
-        f"{median_ms(lambda: render_frame(scene, next(frames) % 8, cfg)):.1f} ms  (target <= 100 ms)"
+        f"render one keyframe (6 images {cfg.image_size[0]}x{cfg.image_size[1]} and a LiDAR sweep): "
+        f"{ms(lambda: render_frame(scene, next(frames) % 8, cfg)):.1f} ms (target: <= 100 ms)"
     )
     data = scene_samples(cfg, 1, ("occupancy",))
-    model = UniWorld(cfg)
-    opt = torch.optim.AdamW(model.parameters(), cfg.lr)
-    batch = to_device(data, list(range(4)), "cpu", ("images", "intrinsics", "cam2ego", "occupancy"))
-
-    def step():
-        loss = focal_loss(model(batch["images"], batch["intrinsics"], batch["cam2ego"]), batch["occupancy"])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-    print(f"one pre-training step, batch 4 (forward, backward, AdamW): {median_ms(step):.1f} ms  (target <= 100 ms)")
-    points = frustum_points(cfg, batch["intrinsics"], batch["cam2ego"]).reshape(4, -1, 3)
-    features = torch.randn(*points.shape[:2], cfg.context_channels)
-    t_splat, t_cumsum = (
-        median_ms(lambda: splat(features, points, cfg)),
-        median_ms(lambda: cumsum_splat(features, points, cfg)),
-    )
-    ref = splat(features.double(), points.double(), cfg)
+    for batch_size in (cfg.batch_size, 4):
+        b = to_device(data, list(range(batch_size)), "cpu", ("images", "intrinsics", "cam2ego", "occupancy"))
+        step = training_step(UniWorld(cfg), b, cfg)
+        print(
+            f"one pre-training step, batch {batch_size} (forward, backward, AdamW): {ms(step):.1f} ms"
+            + (" (target: <= 100 ms)" if batch_size == 4 else "")
+        )
+    points = frustum_points(cfg, b["intrinsics"], b["cam2ego"]).reshape(4, -1, 3)
+    feats = torch.randn(*points.shape[:2], cfg.context_channels)
+    t_splat, t_cumsum = ms(lambda: splat(feats, points, cfg)), ms(lambda: cumsum_splat(feats, points, cfg))
+    ref = splat(feats.double(), points.double(), cfg)
     err = lambda out: float((out.double() - ref).abs().max() / ref.abs().max())  # noqa: E731
     big = torch.empty(2**25)
-    t_copy = median_ms(lambda: big.clone()) / 1000
-    bandwidth = 2 * big.numel() * 4 / t_copy  # bytes read + written per second
-    moved = (features.numel() + 4 * cfg.grid_shape[1] * cfg.grid_shape[2] * cfg.context_channels) * 4
+    bandwidth = 2 * big.numel() * 4 / (ms(lambda: big.clone()) / 1000)  # bytes read + written per second
+    moved = (feats.numel() + 4 * cfg.grid_shape[1] * cfg.grid_shape[2] * cfg.context_channels) * 4
     print(
-        f"splat of {points.shape[1]} x 4 frustum points, C = {cfg.context_channels}: index_add_ {t_splat:.2f} ms, "
-        f"cumsum trick {t_cumsum:.2f} ms (ratio {t_cumsum / t_splat:.1f}x); max relative error vs float64: "
-        f"index_add_ {err(splat(features, points, cfg)):.1e}, cumsum {err(cumsum_splat(features, points, cfg)):.1e}"
+        f"splat of 4 x {points.shape[1]} frustum points, C = {cfg.context_channels}: index_add_ {t_splat:.2f} ms, "
+        f"cumsum trick {t_cumsum:.2f} ms ({t_cumsum / t_splat:.1f}x slower); largest error vs float64: "
+        f"index_add_ {err(splat(feats, points, cfg)):.0e}, cumsum {err(cumsum_splat(feats, points, cfg)):.0e}"
     )
     print(
-        f"memory-bound estimate: {moved / 1e6:.1f} MB moved at the measured copy bandwidth {bandwidth / 1e9:.1f} GB/s "
-        f"= {1000 * moved / bandwidth:.2f} ms; the splat takes {t_splat / (1000 * moved / bandwidth):.1f}x that"
+        f"memory-bound estimate of the splat: {moved / 1e6:.1f} MB at the measured copy bandwidth "
+        f"{bandwidth / 1e9:.1f} GB/s = {1000 * moved / bandwidth:.2f} ms; index_add_ takes "
+        f"{t_splat / (1000 * moved / bandwidth):.1f}x that"
     )
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
     parser.add_argument(
         "--demo", action="store_true", help="pre-train, fine-tune, evaluate; write figures and results.json"
     )
     parser.add_argument("--experiment", choices=EXPERIMENTS, help="run one of the paper's experiments in miniature")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds per experiment (default 3)")
-    parser.add_argument("--make-data", metavar="DIR", help="write the small dataset data_tiny/ into DIR")
+    parser.add_argument("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
     parser.add_argument("--bench", action="store_true", help="time rendering, a training step and the splat")
     parser.add_argument("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
-    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
-    parser.add_argument("--out", default=None, help="output folder (default runs/demo or runs/experiments)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds of an experiment: seed, seed + 1, ... (default 3)")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    parser.add_argument("--out", help="output folder (default runs/demo, runs/experiments)")
     parser.add_argument("--workers", type=int, default=2, help="processes that render scenes (default 2)")
-    parser.add_argument("--quick", action="store_true", help="a tiny budget that runs every step in seconds")
-    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE", help="override Config fields")
+    parser.add_argument(
+        "--quick", action="store_true", help="a tiny budget and one seed: every step in seconds, numbers meaningless"
+    )
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override Config fields, e.g. --set pretrain_steps=200 image_size=[36,64] (values are JSON)",
+    )
     args = parser.parse_args(argv)
-    cfg = Config(seed=args.seed)
-    cfg = quick(cfg) if args.quick else cfg
-    fields = {f.name: f for f in dataclasses.fields(Config)}
+    cfg = quick(Config(seed=args.seed)) if args.quick else Config(seed=args.seed)
+    fields = {f.name for f in dataclasses.fields(Config)}
     for item in args.set:
         name, _, value = item.partition("=")
         if name not in fields:
-            parser.error(f"--set {item}: Config has no field {name!r}; fields: {', '.join(fields)}")
+            parser.error(f"--set {item}: Config has no field {name!r}; its fields are {', '.join(sorted(fields))}")
         try:
             cfg = dataclasses.replace(cfg, **{name: type(getattr(cfg, name))(json.loads(value))})
         except (ValueError, TypeError) as e:
             parser.error(f"--set {item}: {e}")
+    if args.seeds < 1 or args.workers < 0:
+        parser.error("--seeds must be >= 1 and --workers >= 0")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: CUDA is not available here; use --device cpu")
-    if args.seeds < 1:
-        parser.error(f"--seeds {args.seeds}: must be >= 1")
+        parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
     if args.demo:
         run_demo(cfg, args.out or "runs/demo", args.device, args.workers)
     elif args.experiment:
@@ -2087,7 +2034,7 @@ def main(argv=None):
         )
     elif args.make_data:
         make_data_tiny(args.make_data, cfg)
-        print(f"wrote {args.make_data}/scenes.npz and README.md")
+        print(f"wrote {args.make_data}/scenes.npz and {args.make_data}/README.md")
     elif args.bench:
         run_bench(cfg)
     else:
