@@ -449,3 +449,265 @@ def test_bad_config_values_raise_with_the_field_name():
     ]:
         with pytest.raises(ValueError, match=match):
             uw.Config(**kw)
+
+
+# ---- labels for evaluation, splits ----------------------------------------------
+
+
+def test_moving_masks_cover_the_cars_now_and_later_with_a_margin():
+    # one car driving at 8 m/s along +x from the ego frame origin, ego standing still
+    scene = one_box_scene(center=(0.5, 4.5, 0.8), half=(2.25, 0.95, 0.8), velocity=(8.0, 0.0), cls=uw.VEHICLE)
+    masks = uw.moving_masks(scene, 0, CFG)
+    centers = uw.voxel_centers(CFG)
+    for k in range(1 + CFG.future_frames):
+        inside = np.zeros(CFG.grid_shape, bool)
+        for tk in {0, k}:
+            c = np.array([0.5 + 8.0 * tk * CFG.keyframe_dt, 4.5, 0.8])
+            inside |= np.all((centers >= c - [2.25, 0.95, 0.8]) & (centers < c + [2.25, 0.95, 0.8]), -1)
+        # widen by MOVING_MARGIN cells in x and y (a brute-force dilation), drop the ground layer
+        r = uw.MOVING_MARGIN
+        expected = np.zeros_like(inside)
+        for z, y, x in zip(*np.nonzero(inside)):
+            expected[z, max(0, y - r) : y + r + 1, max(0, x - r) : x + r + 1] = True
+        expected[CFG.ground_layer] = False
+        np.testing.assert_array_equal(masks[k], expected)
+
+
+def test_vehicle_boxes_are_in_the_ego_frame():
+    scene = uw.make_scene(CFG, 3)
+    t = 2
+    boxes = uw.vehicle_boxes(scene, t, CFG)
+    pose = uw.ego_pose(scene, t * CFG.keyframe_dt)
+    world = boxes[:, :3] @ pose[:3, :3].T + pose[:3, 3]
+    centers = uw.boxes_at(scene, t * CFG.keyframe_dt)
+    for box, w in zip(boxes, world):
+        k = np.argmin(np.linalg.norm(centers - w, axis=1))
+        assert np.allclose(centers[k], w, atol=1e-9) and scene.box_class[k] == uw.VEHICLE
+        ego_yaw = math.atan2(pose[1, 0], pose[0, 0])
+        assert np.isclose(math.cos(box[6] + ego_yaw), math.cos(scene.box_yaw[k]))
+        assert np.allclose(pose[:2, :2] @ box[7:9], scene.box_velocity[k])  # back to world axes
+    assert len(boxes) > 3 and np.all(np.abs(boxes[:, :2]) <= 16)
+
+
+def test_pools_are_disjoint_and_label_fractions_split_by_scene():
+    pools = [set(uw.scene_seeds(CFG, p)) for p in ("pretrain", "labelled", "eval")]
+    assert not (pools[0] & pools[1] or pools[0] & pools[2] or pools[1] & pools[2])
+    assert len(pools[0]) > len(pools[1]), "more unlabelled scenes than labelled ones"
+    data = {"scene": np.repeat(np.arange(8), 3), "x": np.arange(24)}
+    part = uw.subset(data, 0.25)
+    assert set(part["scene"]) == {0, 1} and len(part["x"]) == 6  # whole scenes, every frame of each
+
+
+# ---- metrics ----------------------------------------------------------------------
+
+
+def test_iou_and_semantic_metrics_match_counting_by_hand():
+    rng = np.random.default_rng(0)
+    pred, target = rng.random((3, 4, 5)) > 0.5, rng.random((3, 4, 5)) > 0.6
+    tp, fp, fn = (pred & target).sum(), (pred & ~target).sum(), (~pred & target).sum()
+    assert uw.iou(pred, target) == pytest.approx(tp / (tp + fp + fn))
+    mask = rng.random((3, 4, 5)) > 0.5
+    tp, fp, fn = (pred & target & mask).sum(), (pred & ~target & mask).sum(), (~pred & target & mask).sum()
+    assert uw.iou(pred, target, mask) == pytest.approx(tp / (tp + fp + fn))
+    sp, st = rng.integers(0, 7, (2, 8, 6, 6)), rng.integers(0, 7, (2, 8, 6, 6))
+    m = uw.semantic_metrics(sp, st)
+    for k, name in enumerate(uw.CLASSES[1:], start=1):
+        inter, union = ((sp == k) & (st == k)).sum(), ((sp == k) | (st == k)).sum()
+        assert m["per_class_iou"][name] == pytest.approx(inter / union)
+    assert m["miou"] == pytest.approx(np.mean(list(m["per_class_iou"].values())))
+
+
+def gt_boxes():
+    boxes = np.full((2, uw.MAX_BOXES, 9), np.nan, np.float32)
+    boxes[0, :3] = [
+        [5, 2, 0.8, 4.5, 1.9, 1.6, 0.1, 3, 0],
+        [-6, -4, 0.8, 4.5, 1.9, 1.6, 3.1, -8, 0],
+        [10, 7, 0.8, 4.5, 1.9, 1.6, 0.0, 0, 0],
+    ]
+    boxes[1, :2] = [[0, 5, 0.8, 4.5, 1.9, 1.6, 1.5, 0, 4], [12, -12, 0.8, 4.5, 1.9, 1.6, -0.2, 0, 0]]
+    return boxes
+
+
+def as_predictions(boxes, shift=(0.0, 0.0)):
+    out = []
+    for i, b in enumerate(boxes):
+        b = b[~np.isnan(b[:, 0])].copy()
+        b[:, :2] += shift
+        out.append(np.concatenate([b, np.linspace(0.9, 0.5, len(b))[:, None] - 0.01 * i], 1))
+    return out
+
+
+def test_ap_of_perfect_none_and_shifted_predictions():
+    gts = list(gt_boxes())
+    perfect = uw.detection_metrics(as_predictions(gts), gts)
+    assert perfect["map"] == pytest.approx(1.0) and perfect["nds"] == pytest.approx(1.0)
+    assert perfect["mATE"] == pytest.approx(0) and perfect["mASE"] == pytest.approx(0, abs=1e-6)
+    none = uw.detection_metrics([np.zeros((0, 10))] * 2, gts)
+    assert none["map"] == 0 and none["mATE"] == 1
+    shifted = uw.detection_metrics(as_predictions(gts, (1.5 / math.sqrt(2), 1.5 / math.sqrt(2))), gts)
+    assert shifted["ap"] == pytest.approx({"0.5": 0.0, "1.0": 0.0, "2.0": 1.0, "4.0": 1.0})
+    assert shifted["map"] == pytest.approx(0.5) and shifted["mATE"] == pytest.approx(1.5)
+
+
+def test_matching_is_greedy_by_score_as_in_nuscenes():
+    gts = [np.array([[0.0, 0, 0, 4, 2, 1.5, 0, 0, 0]])]
+    # the higher-scored prediction is farther (1.5 m) but within 2 m, so it takes the box; the nearer one is an FP
+    preds = [np.array([[0.0, 0.2, 0, 4, 2, 1.5, 0, 0, 0, 0.8], [1.5, 0, 0, 4, 2, 1.5, 0, 0, 0, 0.9]])]
+    tp, scores, pairs = uw.match_boxes(preds, gts, 2.0)
+    assert list(scores) == [0.9, 0.8] and list(tp) == [True, False] and pairs[0][0][0] == 1.5
+    # nuScenes' AP of (TP, FP) for one box: precision 1 at recalls 0.11 .. 0.99 and 1/2 at recall 1 (np.interp
+    # takes the last point of the repeated recall 1), less the minimum precision 0.1, over 90 recall points
+    assert uw.average_precision(tp, 1) == pytest.approx((89 * 0.9 + 0.4) / 90 / 0.9)
+
+
+def test_heatmap_decoding_recovers_planted_peaks():
+    cfg = CFG
+    boxes = gt_boxes()
+    heat, reg, mask = uw.detection_targets(boxes, cfg)
+    assert heat.max() == 1.0 and mask.sum() == 5 and (heat[mask] == 1).all()
+    out = torch.full((2, 11, cfg.grid_shape[1], cfg.grid_shape[2]), -10.0)
+    out[:, 0] = torch.logit(torch.as_tensor(heat * 0.98).clamp(1e-4, 0.98))  # peaks where the boxes are
+    out[:, 1:] = torch.as_tensor(reg)
+    decoded = uw.decode_boxes(out, cfg, top_k=5)
+    for b in range(2):
+        truth = boxes[b][~np.isnan(boxes[b][:, 0])]
+        found = decoded[b][decoded[b][:, 9] > 0.9]
+        assert len(found) == len(truth)
+        for box in truth:
+            match = found[np.argmin(np.linalg.norm(found[:, :2] - box[:2], axis=1))]
+            np.testing.assert_allclose(match[:6], box[:6], atol=1e-4)
+            assert np.isclose(math.cos(match[6] - box[6]), 1, atol=1e-5)
+            np.testing.assert_allclose(match[7:9], box[7:9], atol=1e-5)
+
+
+# ---- files, checkpoints and the command line ------------------------------------
+
+
+def test_data_tiny_is_what_the_code_makes(tmp_path):
+    uw.make_data_tiny(str(tmp_path))
+    fresh, committed = uw.load_data_tiny(str(tmp_path)), uw.load_data_tiny()
+    assert sorted(fresh) == sorted(committed)
+    for k in fresh:
+        assert np.array_equal(fresh[k], committed[k], equal_nan=fresh[k].dtype.kind == "f"), k
+    assert os.path.getsize(os.path.join(HERE, "data_tiny", "scenes.npz")) < 10e6
+
+
+def test_a_missing_or_corrupt_data_tiny_says_how_to_regenerate(tmp_path):
+    with pytest.raises(FileNotFoundError, match="--make-data"):
+        uw.load_data_tiny(str(tmp_path))
+    (tmp_path / "scenes.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="--make-data"):
+        uw.load_data_tiny(str(tmp_path))
+
+
+def test_files_are_written_whole_or_not_at_all(tmp_path):
+    path = str(tmp_path / "results.json")
+    uw.write_atomic(path, lambda p: open(p, "w").write("old"))
+
+    def broken(p):
+        open(p, "w").write("half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        uw.write_atomic(path, broken)
+    assert open(path).read() == "old" and os.listdir(tmp_path) == ["results.json"]
+
+
+def test_a_checkpoint_that_does_not_fit_names_the_mismatch(tmp_path):
+    small = uw.Config(image_channels=16)
+    path = str(tmp_path / "model.pt")
+    uw.save_checkpoint(uw.UniWorld(small), small, path)
+    assert set(uw.load_checkpoint(path, small).state_dict()) == set(uw.UniWorld(small).state_dict())
+    with pytest.raises(ValueError, match=r"image_encoder\.trunk\.0\.0\.weight: \(8, 3, 3, 3\) in the file"):
+        uw.load_checkpoint(path, CFG)
+    with pytest.raises(ValueError, match="missing"):
+        uw.finetune(CFG, {}, encoder_state={"nonsense": torch.zeros(1)})
+
+
+def run_cli(*args, cwd):
+    return subprocess.run(
+        [sys.executable, os.path.join(HERE, "uniworld.py"), *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
+
+
+def test_demo_end_to_end_with_a_tiny_budget_is_deterministic(tmp_path):
+    results = []
+    for run in ("a", "b"):
+        out = run_cli("--demo", "--quick", "--out", str(tmp_path / run), cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+        assert "pre-trained beats scratch" in out.stdout and "static world" in out.stdout
+        res = json.load(open(tmp_path / run / "results.json"))
+        assert {"seed", "seconds", "pretrain", "finetune", "detection", "claims"} <= set(res)
+        for key in ("loss", "iou", "iou_moving", "static_world_iou", "static_world_iou_moving"):
+            assert len(res["pretrain"][key]) == (len(res["pretrain"]["loss"]) if key == "loss" else 4)
+        assert {(r["init"], r["label_fraction"]) for r in res["finetune"]} == {
+            (i, f) for i in ("scratch", "pretrained") for f in (0.25, 1.0)
+        }
+        assert {"miou", "per_class_iou"} <= set(res["finetune"][0]) and {"map", "nds"} <= set(res["detection"][0])
+        assert res["pretrain"]["static_world_iou"][0] == 1.0
+        for f in ("cameras.png", "occupancy.png", "losses.png", "bev.png", "uniworld_pretrained.pt"):
+            assert os.path.getsize(tmp_path / run / f) > 1000
+        res.pop("seconds")
+        results.append(res)
+    assert results[0] == results[1], "the same seed must give the same numbers"
+
+
+@pytest.mark.parametrize("name", uw.EXPERIMENTS)
+def test_every_experiment_runs_quick(tmp_path, name):
+    out = run_cli("--experiment", name, "--quick", "--out", str(tmp_path), cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    res = json.load(open(tmp_path / name / "results.json"))
+    assert res["experiment"] == name and res["seeds"] == 1 and len(res["runs"]) == 1 and res["claims"]
+    assert "no pre-training" in res["summary"]
+    for arm, metrics in res["summary"].items():
+        assert {"semantic miou", "detection map", "detection nds"} <= set(metrics), arm
+    assert os.path.getsize(tmp_path / name / f"{name}.png") > 1000
+
+
+def test_command_line_explains_itself_and_rejects_bad_input(tmp_path):
+    help_text = run_cli("--help", cwd=tmp_path).stdout
+    for flag in (
+        "--demo",
+        "--experiment",
+        "--seed",
+        "--seeds",
+        "--device",
+        "--out",
+        "--quick",
+        "--make-data",
+        "--bench",
+        "--set",
+        "--workers",
+    ):
+        assert flag in help_text
+    bad = run_cli("--demo", "--set", "no_such_field=3", cwd=tmp_path)
+    assert bad.returncode != 0 and "no field 'no_such_field'" in bad.stderr
+    bad = run_cli("--demo", "--set", "voxel_size=[0.7,1,0.5]", cwd=tmp_path)
+    assert bad.returncode != 0 and "whole voxels" in bad.stderr
+    if not torch.cuda.is_available():
+        bad = run_cli("--demo", "--device", "cuda", cwd=tmp_path)
+        assert bad.returncode != 0 and "no CUDA" in bad.stderr
+
+
+# ---- notebooks --------------------------------------------------------------------
+
+NOTEBOOKS = (
+    sorted(p for p in os.listdir(os.path.join(HERE, "notebooks")) if p.endswith(".ipynb"))
+    if os.path.isdir(os.path.join(HERE, "notebooks"))
+    else []
+)
+
+
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_notebook_runs_top_to_bottom(name):
+    import nbformat
+    from nbclient import NotebookClient
+
+    path = os.path.join(HERE, "notebooks", name)
+    nb = nbformat.read(path, as_version=4)
+    counts = [c.get("execution_count") for c in nb.cells if c.cell_type == "code"]
+    assert counts == list(range(1, len(counts) + 1)), "commit the outputs of one clean top-to-bottom run"
+    assert os.path.getsize(path) < 1.5e6
+    NotebookClient(
+        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": os.path.dirname(path)}}
+    ).execute()  # raises CellExecutionError on the first failing cell

@@ -13,11 +13,11 @@ Read it top to bottom; it is in the order the data flows:
                        parked and moving cars, and the ego car driving through
     3. Sensors         six pinhole cameras and a spinning LiDAR, ray cast
     4. Labels          fused LiDAR -> voxels, now and in the future (4D
-                       occupancy, paper Sec. 3.2); dense semantic labels and
+                       occupancy, paper Sec. 3.1.2); dense semantic labels and
                        boxes for the downstream tasks
     5. Datasets        scenes split by seed: unlabelled / labelled / held out
     6. Model           image encoder -> LSS lift -> splat -> BEV encoder ->
-                       occupancy decoder (paper Sec. 3.1)
+                       occupancy decoder (paper Sec. 3.1, 3.1.1)
     7. Loss            binary focal loss (paper Eq. 1)
     8. Training        label-free pre-training, then fine-tuning
     9. Metrics         IoU per horizon, moving-object IoU, mIoU, detection AP
@@ -107,14 +107,14 @@ class Config:
     image_channels: int = 32  # channels of the image encoder's trunk
     context_channels: int = 24  # C: channels of the lifted image features that are splatted into BEV
     bev_width: int = 64  # channels inside the BEV encoder
-    bev_channels: int = 64  # channels of the BEV encoder's output: decoder_channels * D (Sec. 3.1, C = C' * D)
+    bev_channels: int = 64  # channels of the BEV encoder's output: decoder_channels * D (Sec. 3.1.1: C = C' * D)
     decoder_channels: int = 8  # C': channels per height level once the decoder reshapes BEV into 3D
     # Training.
     batch_size: int = 2  # samples per step (on a CPU, 2 learns more per second than 4)
     lr: float = 3e-3  # peak AdamW learning rate of the one-cycle schedule, for all training
     weight_decay: float = 1e-4  # AdamW weight decay
-    pretrain_steps: int = 500  # optimizer steps of label-free pre-training
-    finetune_steps: int = 50  # optimizer steps of every fine-tuning run, scratch and pre-trained alike
+    pretrain_steps: int = 450  # optimizer steps of label-free pre-training
+    finetune_steps: int = 40  # optimizer steps of every fine-tuning run, scratch and pre-trained alike
     pretrain_scenes: int = 16  # unlabelled scenes (images + LiDAR) for pre-training
     labelled_scenes: int = 8  # scenes with 3D labels (semantic voxels, boxes) for fine-tuning
     eval_scenes: int = 4  # held-out scenes that no training sees
@@ -556,7 +556,7 @@ def render_frame(scene: Scene, t: int, cfg: Config) -> dict:
 
 
 # ---- 4. Labels --------------------------------------------------------------
-# Pre-training labels need no human (paper Sec. 3.2): LiDAR sweeps of several
+# Pre-training labels need no human (paper Sec. 3.1.2): LiDAR sweeps of several
 # keyframes around a keyframe, and the sweeps between them, are moved into one
 # ego frame with the poses and voxelized into binary occupancy. Static things
 # line up; moving cars smear along their path, as in real fused LiDAR. The 4D
@@ -998,7 +998,7 @@ class Encoder(nn.Module):
 
 class OccupancyDecoder(nn.Module):
     """BEV (B, C, H, W) -> (B, T, D, H, W) logits: reshape the channels into
-    height (C = C' * D, paper Sec. 3.1), two 3x3x3 convolutions, then a
+    height (C = C' * D, paper Sec. 3.1.1), two 3x3x3 convolutions, then a
     per-voxel MLP. Used only in pre-training."""
 
     def __init__(self, cfg: Config, outputs: int):
@@ -1222,7 +1222,7 @@ def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="tra
 
 
 def pretrain(cfg: Config, data: dict, device="cpu", steps=None, frames=None, loss=None, log_every=25):
-    """Label-free 4D occupancy pre-training (paper Sec. 3.2). `frames` limits
+    """Label-free 4D occupancy pre-training (paper Sec. 3.1.2, Eq. 1). `frames` limits
     the supervised horizons (1 = 3D pre-training of the current frame only,
     as Occ-BEV); `loss(logits, targets)` replaces the focal loss. Returns the
     model and its loss history."""
