@@ -786,6 +786,23 @@ def write_atomic(path: str, write):
 # data_tiny/: a few sequences saved with every array, for the notebooks and
 # tests. The test suite regenerates it and compares, so it cannot drift.
 TINY_SEEDS = (7, 8)
+DATA_FIELDS = (
+    "pc_range",
+    "voxel_size",
+    "keyframe_dt",
+    "sweeps_between",
+    "fused_keyframes",
+    "future_frames",
+    "keyframes_per_scene",
+    "image_size",
+    "camera_fov",
+    "back_camera_fov",
+    "lidar_beams",
+    "lidar_elevation",
+    "lidar_azimuths",
+    "lidar_range",
+    "moving_cars_per_lane",
+)  # the Config fields the data depend on
 TINY_README = """# data_tiny
 
 Written by `python uniworld.py --make-data data_tiny` (the default Config);
@@ -805,7 +822,7 @@ Written by `python uniworld.py --make-data data_tiny` (the default Config);
 | moving | (S, T, D, H, W) bool | the voxels where moving-object IoU is counted |
 | boxes | (S, 32, 9) float32 | vehicles (x, y, z, l, w, h, yaw, vx, vy), NaN rows pad |
 | scene, keyframe | (S,) | the scene seed and keyframe index of each sample |
-| config | str | the Config as JSON |
+| config | str | the Config fields the data depend on (DATA_FIELDS), as JSON |
 """
 
 
@@ -820,7 +837,7 @@ def make_data_tiny(path: str, cfg: Config | None = None):
         lidar=np.concatenate([f["lidar"] for f in frames]),
         lidar_labels=np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8),
         lidar_count=np.array([len(f["lidar"]) for f in frames]),
-        config=json.dumps(dataclasses.asdict(cfg)),
+        config=json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS}),
     )
     write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
     readme = TINY_README.format(n=len(frames), seeds=", ".join(map(str, TINY_SEEDS)))
@@ -842,8 +859,8 @@ def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__fi
     missing = set(LABELS + ("images", "depth", "lidar", "config")) - set(data)
     if missing:
         raise ValueError(f"{file} lacks the arrays {sorted(missing)}: {fix}")
-    if json.loads(str(data["config"])) != json.loads(json.dumps(dataclasses.asdict(Config()))):
-        raise ValueError(f"{file} was written with another Config than this uniworld.py's default: {fix}")
+    if json.loads(str(data["config"])) != json.loads(json.dumps({k: getattr(Config(), k) for k in DATA_FIELDS})):
+        raise ValueError(f"{file} was made with other world, sensor or label settings than this Config's: {fix}")
     return data
 
 
@@ -1456,6 +1473,7 @@ def evaluate_pretraining(model, train_data, eval_data, device, frames=None) -> d
         **occupancy_metrics(pred, eval_data),
         static_world_iou=static["iou"],
         static_world_iou_moving=static["iou_moving"],
+        full_iou=full["iou"],
         full_iou_moving=full["iou_moving"],
         prob=prob,
     )
@@ -1681,12 +1699,13 @@ def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
 
 
 def print_demo(res: dict, cfg: Config):
-    p, f = res["pretrain"], cfg.label_fraction
+    p = res["pretrain"]
     heads = "".join(f"{'now' if k == 0 else f'+{k * cfg.keyframe_dt:.1f}s':>8}" for k in range(1 + cfg.future_frames))
     print(f"\nPre-training, on {cfg.eval_scenes} held-out scenes{heads}")
     for name, key in [
         ("occupancy IoU      4D model", "iou"),
         ("                   static world", "static_world_iou"),
+        ("                   all occupied", "full_iou"),
         ("moving-object IoU  4D model", "iou_moving"),
         ("                   static world", "static_world_iou_moving"),
         ("                   all occupied", "full_iou_moving"),
@@ -1700,7 +1719,7 @@ def print_demo(res: dict, cfg: Config):
     ]:
         for fraction in dict.fromkeys(r["label_fraction"] for r in res[task]):
             a, b = pair(res[task], key, fraction)
-            scenes = res[task][0]["scenes"] if fraction == f else res["finetune"][-1]["scenes"]
+            scenes = next(r["scenes"] for r in res[task] if r["label_fraction"] == fraction)
             print(f"  {name:<26} {fraction:>5.0%} ({scenes} sc.) {a:9.3f} {b:11.3f} {b - a:+9.3f}")
     print()
     for c in res["claims"]:
@@ -1711,6 +1730,7 @@ def print_demo(res: dict, cfg: Config):
 # fine-tuned on both tasks; every number of every seed goes to
 # DIR/NAME/results.json with its mean and std over seeds, a plot to NAME.png.
 EXPERIMENTS = ("label-efficiency", "fusion-frames", "3d-vs-4d", "loss")
+EXPERIMENT_FINETUNE = 3  # experiments fine-tune 3x the demo's steps: at 40 steps scratch cannot use more labels
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
 
 
@@ -1727,23 +1747,22 @@ def experiment_arms(name: str, cfg: Config) -> list:
 
 
 def label_stats(cfg: Config, data: dict, samples=24) -> dict:
-    """How full fused labels are, and how much they smear: the share of the
-    occupied voxels near moving cars (the moving-IoU band) that lie outside
-    the cars' boxes at the keyframe."""
-    near = outside = 0
+    """How full fused labels are (the share of occupied voxels now), and how much they
+    smear: occupied voxels per sample near moving cars (the moving-IoU band) where the
+    scene is free space at the keyframe."""
+    smear = []
     for seed, t, occ in list(zip(data["scene"], data["keyframe"], data["occupancy"][:, 0]))[:samples]:
         scene, tsec = make_scene(cfg, int(seed)), t * cfg.keyframe_dt
-        band = moving_masks(scene, int(t), cfg)[0] & occ
-        near += band.sum()
-        outside += (band & (label_grid(scene, tsec, ego_pose(scene, tsec), cfg, True) == 0)).sum()
-    return dict(label_density=float(data["occupancy"][:, 0].mean()), label_smear=float(outside / max(near, 1)))
+        free = label_grid(scene, tsec, ego_pose(scene, tsec), cfg) == EMPTY
+        smear.append(int((occ & moving_masks(scene, int(t), cfg)[0] & free).sum()))
+    return dict(label_density=float(data["occupancy"][:, 0].mean()), label_smear=float(np.mean(smear)))
 
 
 def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", workers: int = 2) -> dict:
     start, runs, typo_losses = time.time(), [], []
     fractions = FRACTIONS if name == "label-efficiency" else (cfg.label_fraction,)
     for s in range(seeds):
-        c = dataclasses.replace(cfg, seed=cfg.seed + s)
+        c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=EXPERIMENT_FINETUNE * cfg.finetune_steps)
         print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
         lab = build_dataset(c, scene_seeds(c, "labelled"), ("semantic", "boxes"), workers)
         ev = build_dataset(c, scene_seeds(c, "eval"), LABELS, workers)
@@ -1819,17 +1838,17 @@ def experiment_claims(name: str, summary: dict, cfg: Config, typo_losses: list) 
     m = lambda arm, metric, key: summary[arm][metric][str(key)][0]  # noqa: E731
     f, last, claims = str(cfg.label_fraction), str(cfg.future_frames), []
     if name == "label-efficiency":
-        full = m("no pre-training", "semantic miou", 1.0)
-        curve = [m("4D pre-training", "semantic miou", fr) for fr in FRACTIONS]
-        match = next((fr for fr, v in zip(FRACTIONS, curve) if v >= full), None)
-        claims.append(
-            (
-                match is not None and match < 1,
-                f"4D pre-training matches scratch's 100%-label mIoU ({full:.3f})"
-                f" with {'no fraction' if match is None else f'{match:.1%}'} of the labels (paper: 75%)",
+        for metric in ("detection map", "semantic miou"):
+            full = m("no pre-training", metric, 1.0)
+            match = next((fr for fr in FRACTIONS if m("4D pre-training", metric, fr) >= full), None)
+            used = "none of the fractions" if match is None else f"{match:.1%} of the labels"
+            claims.append(
+                (
+                    match is not None and match <= 0.75,
+                    f"4D pre-training matches scratch's {metric} with all "
+                    f"labels ({full:.3f}) with {used} (paper, detection: 75%)",
+                )
             )
-        )
-        for metric in ("semantic miou", "detection map"):
             gains = [m("4D pre-training", metric, fr) - m("no pre-training", metric, fr) for fr in FRACTIONS]
             claims.append(
                 (
@@ -1887,23 +1906,27 @@ def plot_experiment(res: dict):
         ax.set(title=f"{metric} (held-out)")
         ax.legend(fontsize=7)
     ax = axes[2]
-    for label, metrics in summary.items():
-        key = {"fusion-frames": "label_smear", "loss": "iou"}.get(name, "iou_moving")
-        if key in metrics:
-            keys, (mean, std) = list(metrics[key]), zip(*metrics[key].values())
-            ax.errorbar([int(k) if k else 0 for k in keys], mean, std, label=label, marker="o", capsize=3)
+    if name == "fusion-frames":  # what fusing more keyframes does to the labels
+        arms = [a for a in summary if "label_smear" in summary[a]]
+        ax.bar(range(len(arms)), [summary[a]["label_smear"][""][0] for a in arms], tick_label=arms)
+        ax.set(title="label voxels in free space near moving cars", ylabel="voxels per sample")
+    else:
+        key = "iou" if name == "loss" else "iou_moving"
+        for label, metrics in summary.items():
+            if key in metrics:
+                mean, std = zip(*metrics[key].values())
+                ax.errorbar(range(len(mean)), mean, std, label=label, marker="o", capsize=3)
+        ax.set(title=f"{'occupancy' if name == 'loss' else 'moving-object'} IoU per horizon", xlabel="keyframes ahead")
+        ax.legend(fontsize=7)
     if name == "loss":
-        typo = np.mean(res["printed_alpha2_gamma025_loss"], 0)
         ax2 = ax.twinx()
-        ax2.plot(np.linspace(0, len(mean) - 1, len(typo)), typo, "r:", label="loss with alpha 2, gamma 0.25")
+        ax2.plot(
+            np.linspace(0, res["config"]["future_frames"], len(res["printed_alpha2_gamma025_loss"][0])),
+            np.mean(res["printed_alpha2_gamma025_loss"], 0),
+            "r:",
+            label="loss, printed alpha 2, gamma 0.25",
+        )
         ax2.legend(fontsize=7, loc="lower left")
-    ax.set(
-        title={"fusion-frames": "label smear on moving cars", "loss": "occupancy IoU per horizon"}.get(
-            name, "moving-object IoU per horizon"
-        ),
-        xlabel="arm" if name == "fusion-frames" else "horizon",
-    )
-    ax.legend(fontsize=7)
     fig.suptitle(f"{name}, {res['seeds']} seed(s)")
     fig.tight_layout()
     return fig
