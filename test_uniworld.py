@@ -649,7 +649,16 @@ def test_demo_end_to_end_with_a_tiny_budget_is_deterministic(tmp_path):
             assert os.path.getsize(tmp_path / run / f) > 1000
         res.pop("seconds")
         results.append(res)
-    assert results[0] == results[1], "the same seed must give the same numbers"
+    assert results[0] == results[1], f"the same seed must give the same numbers; differ: {differences(*results)[:5]}"
+
+
+def differences(a, b, path=""):
+    """The (path, a, b) of every leaf where two nested dicts/lists differ."""
+    if isinstance(a, dict) and isinstance(b, dict) and a.keys() == b.keys():
+        return [d for k in a for d in differences(a[k], b[k], f"{path}/{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in differences(x, y, f"{path}[{i}]")]
+    return [] if a == b else [(path, a, b)]
 
 
 @pytest.mark.parametrize("name", uw.EXPERIMENTS)

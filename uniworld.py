@@ -865,8 +865,10 @@ def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__fi
 
 
 def to_device(data: dict, idx, device, keys=("images", "intrinsics", "cam2ego")):
-    """Samples idx of `data` as tensors; images become float in [0, 1]."""
-    out = {k: torch.as_tensor(data[k][idx]).to(device) for k in keys}
+    """Samples idx of `data` as tensors; images become float in [0, 1]. The
+    arrays are copied into torch's own (64-byte aligned) memory: results of
+    vectorised kernels must not depend on where NumPy happened to put a batch."""
+    out = {k: torch.tensor(data[k][idx], device=device) for k in keys}
     if "images" in out:
         out["images"] = out["images"].float() / 255
     return out
@@ -888,7 +890,10 @@ def frustum_points(cfg: Config, intrinsics: torch.Tensor, cam2ego: torch.Tensor)
     intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4) -> (..., N, Dd, h, w, 3).
     Cell (i, j) covers input pixels [s*j, s*j + s - 1] (s = feature_stride),
     so its centre is at u = s*j + (s - 1) / 2 (likewise v); bin k sits at its
-    centre depth d_k = min + (k + 1/2) * step along the camera z axis.
+    centre depth d_k = min + (k + 1/2) * step along the camera z axis. (The
+    encoder's padded 3x3 stride-2 convolutions centre cell j's receptive field
+    on pixel s*j, 1.5 pixels up and left of this; the features are learned,
+    and LSS implementations differ on where a cell sits too.)
     """
     s, (h, w) = cfg.feature_stride, cfg.feature_size
     d0, _, ds = cfg.depth_bins
@@ -1191,9 +1196,7 @@ def heatmap_focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor
 
 def detection_loss(model, data, idx, device):
     batch = to_device(data, idx, device)
-    heat, reg, mask = (
-        torch.as_tensor(a, device=device) for a in detection_targets(data["boxes"][idx], model.encoder.cfg)
-    )
+    heat, reg, mask = (torch.tensor(a, device=device) for a in detection_targets(data["boxes"][idx], model.encoder.cfg))
     out = model(batch["images"], batch["intrinsics"], batch["cam2ego"])  # (B, 11, H, W)
     reg_loss = F.l1_loss(out[:, 1:].permute(0, 2, 3, 1)[mask], reg.permute(0, 2, 3, 1)[mask]) if mask.any() else 0.0
     return heatmap_focal_loss(out[:, 0], heat) + reg_loss
@@ -1893,15 +1896,17 @@ def plot_experiment(res: dict):
     import matplotlib.pyplot as plt
 
     name, summary = res["experiment"], res["summary"]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    fig, axes = plt.subplots(1, 4 if name == "loss" else 3, figsize=(18 if name == "loss" else 14, 3.8))
     for ax, metric in zip(axes, ("semantic miou", "detection map")):
         for i, (label, metrics) in enumerate(summary.items()):
             keys, (mean, std) = list(metrics[metric]), zip(*metrics[metric].values())
             if name == "label-efficiency":
-                ax.errorbar([float(k) for k in keys], mean, std, label=label, marker="o", capsize=3)
-                ax.set(xscale="log", xticks=FRACTIONS, xticklabels=[f"{x:.1%}" for x in FRACTIONS], xlabel="labels")
+                ax.errorbar([float(k) for k in keys], mean, std, label=label, marker="o", capsize=3, color=f"C{i}")
+                ax.set_xscale("log")
+                ax.minorticks_off()
+                ax.set(xticks=FRACTIONS, xticklabels=[f"{x:.1%}" for x in FRACTIONS], xlabel="labels")
             else:
-                ax.bar(i, mean[0], yerr=std[0], capsize=3, label=label)
+                ax.bar(i, mean[0], yerr=std[0], capsize=3, label=label, color=f"C{i}")
                 ax.set_xticks([])
         ax.set(title=f"{metric} (held-out)")
         ax.legend(fontsize=7)
@@ -1912,21 +1917,21 @@ def plot_experiment(res: dict):
         ax.set(title="label voxels in free space near moving cars", ylabel="voxels per sample")
     else:
         key = "iou" if name == "loss" else "iou_moving"
-        for label, metrics in summary.items():
+        for i, (label, metrics) in enumerate(summary.items()):
             if key in metrics:
                 mean, std = zip(*metrics[key].values())
-                ax.errorbar(range(len(mean)), mean, std, label=label, marker="o", capsize=3)
+                ax.errorbar(range(len(mean)), mean, std, label=label, marker="o", capsize=3, color=f"C{i}")
+        static = [m["static_world_iou_moving"] for m in summary.values() if "static_world_iou_moving" in m]
+        if key == "iou_moving" and static:  # the baseline that ignores motion: the current target copied forward
+            static = static[0]
+            ax.plot(range(len(static)), [m for m, _ in static.values()], "k--", label="static world (ground truth)")
         ax.set(title=f"{'occupancy' if name == 'loss' else 'moving-object'} IoU per horizon", xlabel="keyframes ahead")
         ax.legend(fontsize=7)
-    if name == "loss":
-        ax2 = ax.twinx()
-        ax2.plot(
-            np.linspace(0, res["config"]["future_frames"], len(res["printed_alpha2_gamma025_loss"][0])),
-            np.mean(res["printed_alpha2_gamma025_loss"], 0),
-            "r:",
-            label="loss, printed alpha 2, gamma 0.25",
-        )
-        ax2.legend(fontsize=7, loc="lower left")
+    if name == "loss":  # the printed alpha = 2, gamma = 0.25: the loss falls below zero and keeps falling
+        typo = np.mean(res["printed_alpha2_gamma025_loss"], 0)
+        axes[3].plot(np.arange(1, len(typo) + 1), typo, "r")
+        axes[3].axhline(0, color="k", lw=0.5)
+        axes[3].set(title="loss with the printed alpha 2, gamma 0.25", xlabel="step", ylabel="loss")
     fig.suptitle(f"{name}, {res['seeds']} seed(s)")
     fig.tight_layout()
     return fig
