@@ -498,6 +498,15 @@ def test_pools_are_disjoint_and_label_fractions_split_by_scene():
     assert set(part["scene"]) == {0, 1} and len(part["x"]) == 6  # whole scenes, every frame of each
 
 
+def test_rendering_in_worker_processes_gives_the_same_dataset():
+    cfg = uw.quick(CFG)
+    seeds = uw.scene_seeds(cfg, "pretrain")
+    serial, parallel = (uw.build_dataset(cfg, seeds, ("occupancy", "boxes"), workers) for workers in (0, 2))
+    assert sorted(serial) == sorted(parallel)
+    for k in serial:
+        np.testing.assert_array_equal(serial[k], parallel[k], err_msg=k)
+
+
 # ---- metrics ----------------------------------------------------------------------
 
 
