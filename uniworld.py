@@ -527,9 +527,10 @@ def render_cameras(scene: Scene, t: int, cfg: Config) -> dict:
         cam2world = pose @ cam2ego[i]
         d = (pix @ np.linalg.inv(K[i]).T) @ cam2world[:3, :3].T  # (H*W, 3), camera-z component 1
         z, _, normal, color = cast_rays(scene, tsec, cam2world[:3, 3], d)
+        length = np.linalg.norm(d, axis=1)  # metres per unit of depth along each ray
         light = 0.45 + 0.55 * np.clip(normal @ SUN, 0, 1)
-        fog = np.exp(-np.where(np.isfinite(z), z * np.linalg.norm(d, axis=1), np.inf) / 60.0)[:, None]
-        sky = SKY * (1.0 - 0.25 * np.clip(-d[:, 2:3] / np.linalg.norm(d, axis=1, keepdims=True), -1, 1))
+        fog = np.exp(-np.where(np.isfinite(z), z * length, np.inf) / 60.0)[:, None]
+        sky = SKY * (1.0 - 0.25 * np.clip(-d[:, 2:3] / length[:, None], -1, 1))
         rgb = np.where(np.isfinite(z)[:, None], (color * light[:, None]) * fog + sky * (1 - fog), sky)
         images.append(rgb.reshape(hgt, wid, 3).transpose(2, 0, 1))
         depth.append(z.reshape(hgt, wid))
@@ -918,16 +919,22 @@ def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Te
     """
     B, P, C = features.shape
     _, H, W = cfg.grid_shape
-    lo = torch.tensor(cfg.pc_range[:3], device=points.device, dtype=points.dtype)
-    size = torch.tensor(cfg.voxel_size, device=points.device, dtype=points.dtype)
-    idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
-    D = cfg.grid_shape[0]
-    inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)  # (B, P)
-    batch = torch.arange(B, device=points.device)[:, None]
-    cell = (batch * H + idx[..., 1]) * W + idx[..., 0]  # (B, P) flat index into (B, H, W)
+    cell, inside = bev_cells(points, cfg)
     cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
     bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))
     return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
+
+
+def bev_cells(points: torch.Tensor, cfg: Config):
+    """Ego points (B, P, 3) -> flat index into (B, H, W) of each point's BEV cell
+    (B, P), and whether the point lies inside the grid on every axis (B, P)."""
+    D, H, W = cfg.grid_shape
+    lo = torch.tensor(cfg.pc_range[:3], device=points.device, dtype=points.dtype)
+    size = torch.tensor(cfg.voxel_size, device=points.device, dtype=points.dtype)
+    idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
+    inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
+    batch = torch.arange(len(points), device=points.device)[:, None]
+    return (batch * H + idx[..., 1]) * W + idx[..., 0], inside
 
 
 def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2):
@@ -1250,13 +1257,12 @@ def pretrain(cfg: Config, data: dict, device="cpu", steps=None, frames=None, los
     model = UniWorld(cfg)
     T = 1 + cfg.future_frames if frames is None else frames
     device = torch.device(device)
+    loss = loss or (lambda x, t: focal_loss(x, t, cfg.focal_alpha, cfg.focal_gamma))
 
     def loss_fn(model, data, idx):
         batch = to_device(data, idx, device, ("images", "intrinsics", "cam2ego", "occupancy"))
         logits = model(batch["images"], batch["intrinsics"], batch["cam2ego"])
-        if loss is not None:
-            return loss(logits[:, :T], batch["occupancy"][:, :T])
-        return focal_loss(logits[:, :T], batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
+        return loss(logits[:, :T], batch["occupancy"][:, :T])
 
     history = train(
         model, loss_fn, data, cfg.pretrain_steps if steps is None else steps, cfg, device, "pretrain", log_every
@@ -1618,8 +1624,9 @@ def quick(cfg: Config) -> Config:
 
 
 def fine_tune_and_score(cfg, lab, ev, fraction, task, state, device, log_every=0) -> dict:
-    model, history = finetune(cfg, subset(lab, fraction), task, state, device, log_every=log_every)
-    scenes = len(set(subset(lab, fraction)["scene"].tolist()))
+    part = subset(lab, fraction)
+    model, history = finetune(cfg, part, task, state, device, log_every=log_every)
+    scenes = len(set(part["scene"].tolist()))
     init = "scratch" if state is None else "pretrained"
     return dict(
         init=init,
@@ -1725,7 +1732,11 @@ def print_demo(res: dict, cfg: Config):
             scenes = next(r["scenes"] for r in res[task] if r["label_fraction"] == fraction)
             print(f"  {name:<26} {fraction:>5.0%} ({scenes} sc.) {a:9.3f} {b:11.3f} {b - a:+9.3f}")
     print()
-    for c in res["claims"]:
+    print_claims(res["claims"])
+
+
+def print_claims(claims: list):
+    for c in claims:
         print(("  holds:  " if c["holds"] else "  FAILS:  ") + c["claim"])
 
 
@@ -1818,8 +1829,7 @@ def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", w
                 continue
             cells = "  ".join(f"{k}: {m:.3f}+-{sd:.3f}" if k else f"{m:.3f}+-{sd:.3f}" for k, (m, sd) in values.items())
             print(f"  {label:<32} {metric:<24} {cells}")
-    for c in res["claims"]:
-        print(("  holds:  " if c["holds"] else "  FAILS:  ") + c["claim"])
+    print_claims(res["claims"])
     folder = os.path.join(out, name)
     save_figure(plot_experiment(res), os.path.join(folder, f"{name}.png"))
     write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
@@ -1942,10 +1952,9 @@ def cumsum_splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> t
     the points by cell, cumulative-sum their features, keep each cell's last
     sum and subtract the previous cell's."""
     B, P, C = features.shape
-    D, H, W = cfg.grid_shape
-    idx = torch.floor((points - torch.tensor(cfg.pc_range[:3])) / torch.tensor(cfg.voxel_size)).long()
-    keep = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
-    ranks, order = ((torch.arange(B)[:, None] * H + idx[..., 1]) * W + idx[..., 0])[keep].sort()
+    _, H, W = cfg.grid_shape
+    cell, keep = bev_cells(points, cfg)
+    ranks, order = cell[keep].sort()
     x = features[keep][order].cumsum(0)
     last = torch.ones_like(ranks, dtype=torch.bool)
     last[:-1] = ranks[1:] != ranks[:-1]
