@@ -1,6 +1,7 @@
 """Tests of uniworld.py against independent references: projections by hand,
 brute-force loops, formulas written out, and real runs of the command line."""
 
+import dataclasses
 import json
 import math
 import os
@@ -278,17 +279,33 @@ def test_voxelize_matches_a_brute_force_loop():
 
 
 def test_occupancy_targets_are_in_the_current_ego_frame():
-    scene = uw.make_scene(CFG, 1)
-    occ = uw.occupancy_targets(scene, 1, CFG)
+    # the ego drives at 5 m/s along world +x (2.5 m per keyframe); a static wall across x = 10 .. 11 m and a car
+    # driving at 6 m/s along +x at y = -5 (world = ego frame at t = 0). In the ego frame of keyframe 0 the wall
+    # stays in its voxels at every horizon, although the ego has moved on by up to 7.5 m.
+    scene = empty_scene(
+        box_center=np.array([[10.5, 6.0, 1.5], [-6.0, -5.0, 0.8]]),
+        box_half=np.array([[0.5, 3.0, 1.5], [2.25, 0.95, 0.8]]),
+        box_yaw=np.zeros(2),
+        box_velocity=np.array([[0.0, 0.0], [6.0, 0.0]]),
+        box_color=np.ones((2, 3)),
+        box_class=np.array([uw.BUILDING, uw.VEHICLE]),
+        ego_speed=5.0,
+    )
+    occ = uw.occupancy_targets(scene, 0, CFG)
     assert occ.shape == (1 + CFG.future_frames, *CFG.grid_shape) and occ.dtype == bool
+    ix = math.floor((10.0 - CFG.pc_range[0]) / CFG.voxel_size[0])  # the wall's front face, x = 10 m
+    iy = slice(math.floor((3.0 - CFG.pc_range[1]) / CFG.voxel_size[1]), math.floor((9.0 - CFG.pc_range[1]) / 1.0))
+    z1 = CFG.ground_layer + 1
     for k in range(1 + CFG.future_frames):
-        np.testing.assert_array_equal(occ[k], uw.voxelize(uw.fuse_lidar(scene, 1 + k, CFG, frame=1), CFG))
-    # the buildings are static, so they stay in place across horizons in the frame of t
-    sem = uw.semantic_targets(scene, 1, CFG)
-    building = sem == uw.BUILDING
-    for k in range(1 + CFG.future_frames):
-        hit = occ[k] & building
-        assert hit.sum() > 0.5 * (occ[0] & building).sum()
+        wall = occ[k, z1:, iy, ix]  # seen from the front, at every height layer the LiDAR reaches
+        assert wall[:3].mean() > 0.5, k  # the face is occupied at the same place for every horizon
+        assert not occ[k, z1:, iy, ix + 2 :].any(), k  # and nothing behind the face (ix + 2 and on)
+        # the car: at horizon k its centre has driven 6 * 0.5 * k m; the voxel column of that centre is occupied
+        cx = -6.0 + 6.0 * CFG.keyframe_dt * k
+        assert occ[k, z1, math.floor(-5.0 - CFG.pc_range[1]), math.floor(cx - CFG.pc_range[0])], k
+    # with the ego moving on, a target in the ego frame of keyframe 3 would put the wall 7.5 m nearer
+    later = uw.voxelize(uw.fuse_lidar(scene, 3, CFG), CFG)
+    assert later[z1:, iy, ix - 8 : ix - 6].any() and not later[z1:, iy, ix].any()
 
 
 def test_semantic_targets_from_geometry():
@@ -320,7 +337,7 @@ def test_frustum_points_reproject_to_cell_centres_at_bin_depths():
     pts = uw.frustum_points(CFG, b["intrinsics"].double(), b["cam2ego"].double())[0]  # (N, Dd, h, w, 3)
     N, Dd, h, w, _ = pts.shape
     assert (N, Dd, (h, w)) == (6, CFG.num_depth_bins, CFG.feature_size)
-    s = CFG.feature_stride
+    s = uw.FEATURE_STRIDE
     for cam in range(N):
         K, c2e = b["intrinsics"][0, cam].double().numpy(), b["cam2ego"][0, cam].double().numpy()
         for d, i, j in [(0, 0, 0), (Dd - 1, h - 1, w - 1), (5, 3, 7)]:
@@ -409,9 +426,13 @@ def test_focal_loss_is_finite_for_huge_logits_and_rejects_the_papers_typo():
     assert torch.isfinite(loss) and torch.isfinite(logits.grad).all()
     assert loss.item() == pytest.approx((0.75 * 100 + 0.25 * 100) / 4, rel=1e-4)  # the two wrong ones, (1 - p_t)^2 = 1
     with pytest.raises(ValueError, match="typo"):
-        uw.focal_loss(logits, targets, alpha=2.0, gamma=0.25)
-    with pytest.raises(ValueError, match="gamma"):
-        uw.focal_loss(logits, targets, alpha=0.25, gamma=-1.0)
+        uw.Config(focal_alpha=2.0, focal_gamma=0.25)
+    with pytest.raises(ValueError, match="focal_gamma"):
+        uw.Config(focal_gamma=-1.0)
+    # with the printed alpha = 2 an empty voxel weighs 1 - alpha = -1: the loss of a confident "empty" is negative
+    empty, label = torch.tensor([-5.0]), torch.tensor([0])
+    typo = uw.focal_loss(empty, label, 2.0, 0.25).item()
+    assert typo < 0 and typo == pytest.approx(focal_by_hand(empty, label, 2.0, 0.25).item(), rel=1e-5)
 
 
 def test_model_runs_forward_and_backward_on_rendered_frames():
@@ -441,7 +462,8 @@ def test_bad_config_values_raise_with_the_field_name():
         (dict(future_frames=-1), "future_frames"),
         (dict(fused_keyframes=2), "odd"),
         (dict(image_size=(35, 64)), "divisible"),
-        (dict(decoder_channels=4), "decoder_channels \\* D"),
+        (dict(depth_bins=(1.0, 25.0, 0.7)), "whole number of steps"),
+        (dict(camera_fov=180.0), "camera_fov"),
         (dict(pc_range=(1, 0, 0, 0, 1, 1)), "pc_range"),
         (dict(label_fraction=0.0), "label_fraction"),
         (dict(batch_size=0), "batch_size"),
@@ -449,6 +471,185 @@ def test_bad_config_values_raise_with_the_field_name():
     ]:
         with pytest.raises(ValueError, match=match):
             uw.Config(**kw)
+
+
+def cumsum_splat(features, points, cfg):
+    """The original LSS "cumsum trick", written out as a second, independent splat: sort the points by cell,
+    take the running sum of their features, keep each cell's last sum and subtract the previous cell's."""
+    B, P, C = features.shape
+    _, H, W = cfg.grid_shape
+    ix, iy, iz = (torch.floor((points[..., a] - cfg.pc_range[a]) / cfg.voxel_size[a]).long() for a in range(3))
+    keep = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H) & (iz >= 0) & (iz < cfg.grid_shape[0])
+    cell = ((torch.arange(B)[:, None] * H + iy) * W + ix)[keep]
+    ranks, order = cell.sort()
+    x = features[keep][order].double().cumsum(0)
+    last = torch.ones_like(ranks, dtype=torch.bool)
+    last[:-1] = ranks[1:] != ranks[:-1]
+    x, ranks = x[last], ranks[last]
+    x = torch.cat([x[:1], x[1:] - x[:-1]])
+    out = torch.zeros(B * H * W, C, dtype=torch.float64).index_copy_(0, ranks, x)
+    return out.view(B, H, W, C).permute(0, 3, 1, 2)
+
+
+def test_splat_agrees_with_the_cumsum_trick_on_frustum_points():
+    b = batch_of_frames(2)
+    points = uw.frustum_points(CFG, b["intrinsics"].double(), b["cam2ego"].double()).reshape(2, -1, 3)
+    features = torch.randn(*points.shape[:2], 4, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    out = uw.splat(features, points, CFG)
+    assert out.abs().sum() > 0
+    torch.testing.assert_close(out, cumsum_splat(features, points, CFG))
+
+
+def test_splat_and_frustum_points_name_the_bad_shape():
+    with pytest.raises(ValueError, match=r"points \(B, P, 3\).*got features \(2, 10, 4\) and points \(2, 10, 2\)"):
+        uw.splat(torch.zeros(2, 10, 4), torch.zeros(2, 10, 2), CFG)
+    with pytest.raises(ValueError, match=r"same B and P; got features \(2, 10, 4\) and points \(1, 10, 3\)"):
+        uw.splat(torch.zeros(2, 10, 4), torch.zeros(1, 10, 3), CFG)
+    with pytest.raises(ValueError, match=r"intrinsics \(\.\.\., N, 3, 3\).*got \(6, 3, 3\) and \(5, 4, 4\)"):
+        uw.frustum_points(CFG, torch.eye(3).expand(6, 3, 3), torch.eye(4).expand(5, 4, 4))
+
+
+def test_lift_splat_matches_a_loop_over_cameras_bins_and_cells():
+    # Dd = 5 bins, C = 3 channels, so swapped axes cannot fit by accident
+    cfg = uw.Config(depth_bins=(2.0, 12.0, 2.0), context_channels=3)
+    b = batch_of_frames(1, cfg)
+    gen = torch.Generator().manual_seed(4)
+    h, w = cfg.feature_size
+    depth_logits = torch.randn(1, 6, 5, h, w, generator=gen, dtype=torch.float64)
+    context = torch.randn(1, 6, 3, h, w, generator=gen, dtype=torch.float64)
+    intrinsics, cam2ego = b["intrinsics"].double(), b["cam2ego"].double()
+    bev = uw.lift_splat(depth_logits, context, intrinsics, cam2ego, cfg)
+    ref = torch.zeros_like(bev)
+    K, c2e = intrinsics[0].numpy(), cam2ego[0].numpy()
+    for n in range(6):
+        prob = torch.softmax(depth_logits[0, n], 0)
+        for d in range(5):
+            depth = 2.0 + (d + 0.5) * 2.0
+            for i in range(h):
+                for j in range(w):
+                    u, v = uw.FEATURE_STRIDE * j + 1.5, uw.FEATURE_STRIDE * i + 1.5  # the cell's pixel centre
+                    p = c2e[n, :3, :3] @ (np.linalg.inv(K[n]) @ [u, v, 1.0] * depth) + c2e[n, :3, 3]
+                    ix, iy, iz = (math.floor((p[a] - cfg.pc_range[a]) / cfg.voxel_size[a]) for a in range(3))
+                    if 0 <= ix < 32 and 0 <= iy < 32 and 0 <= iz < 8:
+                        ref[0, :, iy, ix] += prob[d, i, j] * context[0, n, :, i, j]
+    assert bev.shape == (1, 3, 32, 32) and ref.abs().sum() > 0
+    torch.testing.assert_close(bev, ref)
+
+
+def test_channels_become_heights_as_c_prime_times_d():
+    # C' = 3 channels per height and D = 8 heights: BEV channel c * D + z must be feature c at height z
+    cfg = uw.Config(decoder_channels=3)
+    D = cfg.grid_shape[0]
+    decoder = uw.OccupancyDecoder(cfg)
+    seen = {}
+    decoder.convs[0][0].register_forward_hook(lambda module, inputs, output: seen.update(x=inputs[0]))
+    bev = torch.arange(cfg.bev_channels, dtype=torch.float32)[None, :, None, None].expand(1, -1, 4, 4)
+    assert decoder(bev).shape == (1, 1 + cfg.future_frames, D, 4, 4)
+    c, z = torch.meshgrid(torch.arange(3), torch.arange(D), indexing="ij")
+    torch.testing.assert_close(seen["x"][0, :, :, 0, 0], (c * D + z).float())
+    # and the semantic head's K * D channels: class k at height z is channel k * D + z
+    out = torch.arange(len(uw.CLASSES) * D, dtype=torch.float32)[None, :, None, None].expand(2, -1, 3, 3)
+    k, z = torch.meshgrid(torch.arange(len(uw.CLASSES)), torch.arange(D), indexing="ij")
+    torch.testing.assert_close(uw.semantic_logits(out)[1, :, :, 2, 2], (k * D + z).float())
+
+
+def test_pretraining_overfits_one_fixed_batch():
+    data = uw.scene_samples(CFG, 5, ("occupancy",))
+    one = {k: v[:2] for k, v in data.items()}  # two samples, the batch size: every step sees the same batch
+    _, history = uw.pretrain(CFG, one, steps=100, log_every=0)
+    # the best any constant probability can do on these targets, a grid search over p written out
+    occ = torch.tensor(one["occupancy"])
+    constant = min(
+        uw.focal_loss(torch.full(occ.shape, math.log(p / (1 - p))), occ).item() for p in np.arange(1, 100) / 100
+    )
+    assert np.mean(history[-5:]) < 0.5 * constant and np.mean(history[-5:]) < 0.2 * history[0], (constant, history[-5:])
+
+
+def test_frames_1_supervises_only_the_current_frame():
+    seen = []
+    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy",))
+    uw.pretrain(
+        CFG, data, steps=1, frames=1, loss=lambda x, y: seen.append((x.shape, y.shape)) or x.mean(), log_every=0
+    )
+    assert seen == [(torch.Size([2, 1, *CFG.grid_shape]), torch.Size([2, 1, *CFG.grid_shape]))]
+
+
+class Fixed(torch.nn.Module):
+    """A stand-in model whose output is given: for tests of what is computed from a model's output."""
+
+    def __init__(self, logits):
+        super().__init__()
+        self.logits, self.task, self.dummy = logits, None, torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, images, intrinsics, cam2ego):
+        return self.logits[: len(images)]  # predict() asks in batches of 8 at most, here one batch
+
+
+def test_fit_thresholds_picks_the_best_iou_threshold_and_3d_is_held_still():
+    rng = np.random.default_rng(0)
+    occupancy = rng.random((4, 4, 8, 6, 6)) > 0.7
+    logits = torch.tensor(np.where(occupancy, 1.0, -1.0) + rng.normal(0, 1.2, occupancy.shape), dtype=torch.float32)
+    data = dict(
+        images=np.zeros((4, 6, 3, 36, 64), np.uint8),
+        intrinsics=np.zeros((4, 6, 3, 3), np.float32),
+        cam2ego=np.zeros((4, 6, 4, 4), np.float32),
+        occupancy=occupancy,
+        moving=occupancy,
+    )
+    thresholds = uw.fit_thresholds(Fixed(logits), data, "cpu")
+    prob = torch.sigmoid(logits).numpy()
+    for k in range(4):  # a loop over the same grid of thresholds, written out
+        scores = {}
+        for th in np.arange(0.05, 0.95, 0.05):
+            pred = prob[:, k] > th
+            scores[th] = (pred & occupancy[:, k]).sum() / (pred | occupancy[:, k]).sum()
+        assert thresholds[k] == pytest.approx(max(scores, key=scores.get))
+    # a 3D model (frames = 1) has no future: every horizon is scored with its current prediction
+    metrics, held, _ = uw.evaluate_pretraining(Fixed(logits), data, data, "cpu", frames=1)
+    pred = prob[:, 0] > thresholds[0]
+    for k in range(4):
+        expected = (pred & occupancy[:, k]).sum() / (pred | occupancy[:, k]).sum()
+        assert metrics["model"]["iou"][k] == pytest.approx(expected) and np.array_equal(held[:, k], prob[:, 0])
+
+
+def test_class_weights_are_inverse_square_roots_of_the_counts():
+    semantic = np.repeat(np.arange(7), [899, 99, 24, 0, 8, 3, 15])  # class counts; terrain absent
+    expected = [math.sqrt(900 / (count + 1)) for count in (899, 99, 24, 0, 8, 3, 15)]  # +1: absent classes stay finite
+    np.testing.assert_allclose(uw.class_weights(semantic).numpy(), expected, rtol=1e-6)
+
+
+def test_tied_scores_are_matched_in_the_order_of_nuscenes_devkit():
+    # one true box in sample 0; two predictions of score 0.6, at x = 0.1 in sample 0 and at x = 0 in sample 1 (no
+    # box there). The devkit sorts (score, index) pairs descending, so the later one (sample 1, an FP) goes first:
+    # precision 0 at recall 0, then 1/2 at recall 1, i.e. 0.5 r; AP = mean over r = 0.11 .. 1 of max(0, 0.5 r - 0.1)
+    # / 0.9 = (0.5 * (0.21 + ... + 1.00) - 80 * 0.1) / 90 / 0.9 = 0.2 (uniworld once gave 0.994, the devkit 0.200)
+    gts = [np.array([[0.0, 0, 0, 4.5, 1.9, 1.6, 0, 0, 0]]), np.zeros((0, 9))]
+    preds = [np.array([[0.1, 0, 0, 4.5, 1.9, 1.6, 0, 0, 0, 0.6]]), np.array([[0.0, 0, 0, 4.5, 1.9, 1.6, 0, 0, 0, 0.6]])]
+    tp, _, _ = uw.match_boxes(preds, gts, 2.0)
+    assert list(tp) == [False, True]
+    m = uw.detection_metrics(preds, gts)
+    assert m["map"] == pytest.approx(0.2) and m["mATE"] == pytest.approx(0.1)  # the TP's 0.1 m at every recall
+
+
+def test_tp_errors_as_nuscenes_computes_them():
+    # two true boxes, two TPs: scores 0.9 (errors: 0.5 m, scale 0.5, yaw 0.5, velocity 5 m/s) and 0.8 (1.0 m, 0,
+    # 2 pi - 6 rad, 1 m/s). Recall 0.5 at score 0.9, 1 at 0.8. nuScenes reads each error's running mean (e1, then
+    # m = (e1 + e2) / 2) at the 101 recall points through the score reached there: e1 up to recall 0.5, then
+    # linearly towards m; averaged over r = 0.11 .. 1.00 that is e1 + (m - e1) * 25.5 / 90.
+    gts = [np.array([[0.0, 0, 0, 4, 2, 1.5, 0, 0, 0], [10.0, 0, 0, 4, 2, 1.5, -3.0, 0, 0]])]
+    preds = [np.array([[0.3, 0.4, 0, 4, 2, 3.0, 0.5, 3, 4, 0.9], [11.0, 0, 0, 4, 2, 1.5, 3.0, 1, 0, 0.8]])]
+    m = uw.detection_metrics(preds, gts)
+    w = 25.5 / 90
+    for name, e1, e2 in [("mATE", 0.5, 1.0), ("mASE", 0.5, 0.0), ("mAOE", 0.5, 2 * math.pi - 6), ("mAVE", 5.0, 1.0)]:
+        assert m[name] == pytest.approx(e1 + ((e1 + e2) / 2 - e1) * w), name
+    # AP: 0 at 0.5 m (0.5 is not < 0.5); at 1 m a TP then an FP at recall 0.5: (39 * 0.9 + 0.4) / 90 / 0.9; 1 above
+    assert m["ap"] == pytest.approx({"0.5": 0.0, "1.0": 35.5 / 81, "2.0": 1.0, "4.0": 1.0})
+    tp_scores = [1 - m["mATE"], 1 - m["mASE"], 1 - m["mAOE"], 0.0]  # mAVE > 1 counts as 1
+    assert m["nds"] == pytest.approx((5 * m["map"] + sum(tp_scores)) / 9)
+    # a recall that never passes 10%: 1 TP of 11 boxes gives AP 0 and every TP error 1, as nuScenes' calc_tp
+    gts = [np.array([[3.0 * i, 0, 0, 4, 2, 1.5, 0, 0, 0] for i in range(11)])]
+    low = uw.detection_metrics([np.array([[0.2, 0, 0, 4, 2, 1.5, 0, 0, 0, 0.7]])], gts)
+    assert low["map"] == 0 and all(low[k] == 1.0 for k in ("mATE", "mASE", "mAOE", "mAVE")) and low["nds"] == 0
 
 
 # ---- labels for evaluation, splits ----------------------------------------------
@@ -484,7 +685,7 @@ def test_vehicle_boxes_are_in_the_ego_frame():
         k = np.argmin(np.linalg.norm(centers - w, axis=1))
         assert np.allclose(centers[k], w, atol=1e-9) and scene.box_class[k] == uw.VEHICLE
         ego_yaw = math.atan2(pose[1, 0], pose[0, 0])
-        assert np.isclose(math.cos(box[6] + ego_yaw), math.cos(scene.box_yaw[k]))
+        assert abs(math.remainder(box[6] + ego_yaw - scene.box_yaw[k], 2 * math.pi)) < 1e-9  # the angle, not its cos
         assert np.allclose(pose[:2, :2] @ box[7:9], scene.box_velocity[k])  # back to world axes
     assert len(boxes) > 3 and np.all(np.abs(boxes[:, :2]) <= 16)
 
@@ -499,7 +700,7 @@ def test_pools_are_disjoint_and_label_fractions_split_by_scene():
 
 
 def test_rendering_in_worker_processes_gives_the_same_dataset():
-    cfg = uw.quick(CFG)
+    cfg = dataclasses.replace(CFG, **uw.QUICK)
     seeds = uw.scene_seeds(cfg, "pretrain")
     serial, parallel = (uw.build_dataset(cfg, seeds, ("occupancy", "boxes"), workers) for workers in (0, 2))
     assert sorted(serial) == sorted(parallel)
@@ -633,10 +834,42 @@ def test_a_checkpoint_that_does_not_fit_names_the_mismatch(tmp_path):
         uw.finetune(CFG, {}, encoder_state={"nonsense": torch.zeros(1)})
 
 
+def test_a_file_that_is_not_a_checkpoint_says_so(tmp_path):
+    plain = tmp_path / "plain.pt"
+    torch.save(uw.UniWorld(CFG).state_dict(), plain)  # a bare state dict, not save_checkpoint's file
+    with pytest.raises(ValueError, match=r"not a checkpoint written by save_checkpoint.*encoder\.bev_encoder"):
+        uw.load_checkpoint(str(plain), CFG)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a file torch.load can read"):
+        uw.load_checkpoint(str(junk), CFG)
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    with pytest.raises(ValueError, match="it holds list"):
+        uw.load_checkpoint(str(tmp_path / "list.pt"), CFG)
+
+
 def run_cli(*args, cwd):
     return subprocess.run(
         [sys.executable, os.path.join(HERE, "uniworld.py"), *args], cwd=cwd, capture_output=True, text=True, timeout=600
     )
+
+
+def check_claims(res, stdout):
+    """Every claim's verdict follows from its own numbers, and is printed as it is stored."""
+    assert res["claims"]
+    for c in res["claims"]:
+        if c["se"] is None:  # one seed: only which one is ahead
+            assert c["verdict"] == ("ahead" if c["diff"] > 0 else "behind"), c
+        else:
+            expected = "holds" if c["diff"] > 2 * c["se"] else "fails" if c["diff"] < -2 * c["se"] else "tie"
+            assert c["verdict"] == expected, c
+        shown = c["verdict"].upper() if c["verdict"] == "fails" else c["verdict"]
+        assert f"{shown:<6} {c['claim']}: {c['a']:.3f} vs {c['b']:.3f}" in stdout
+
+
+def config_of(res):
+    """The Config a results.json was made with (JSON turns its tuples into lists)."""
+    return uw.Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["config"].items()})
 
 
 def test_demo_end_to_end_with_a_tiny_budget_is_deterministic(tmp_path):
@@ -644,21 +877,25 @@ def test_demo_end_to_end_with_a_tiny_budget_is_deterministic(tmp_path):
     for run in ("a", "b"):
         out = run_cli("--demo", "--quick", "--out", str(tmp_path / run), cwd=tmp_path)
         assert out.returncode == 0, out.stderr
-        assert "pre-trained beats scratch" in out.stdout and "static world" in out.stdout
         res = json.load(open(tmp_path / run / "results.json"))
-        assert {"seed", "seconds", "pretrain", "finetune", "detection", "claims"} <= set(res)
-        for key in ("loss", "iou", "iou_moving", "static_world_iou", "static_world_iou_moving"):
-            assert len(res["pretrain"][key]) == (len(res["pretrain"]["loss"]) if key == "loss" else 4)
-        assert {(r["init"], r["label_fraction"]) for r in res["finetune"]} == {
-            (i, f) for i in ("scratch", "pretrained") for f in (0.25, 1.0)
-        }
-        assert {"miou", "per_class_iou"} <= set(res["finetune"][0]) and {"map", "nds"} <= set(res["detection"][0])
-        assert res["pretrain"]["static_world_iou"][0] == 1.0
+        check_claims(res, out.stdout)
+        rows = {(r["task"], r["fraction"], r["arm"]): r for r in res["runs"][0]}
+        assert {(t, 0.25, a) for t in uw.TASKS for a in ("scratch", "4D pre-training")} <= set(rows)
+        pre = rows["occupancy", None, "4D pre-training"]
+        assert len(pre["iou"]) == len(pre["iou_moving"]) == 1 + CFG.future_frames
         for f in ("cameras.png", "occupancy.png", "losses.png", "bev.png", "uniworld_pretrained.pt"):
             assert os.path.getsize(tmp_path / run / f) > 1000
         res.pop("seconds")
         results.append(res)
     assert results[0] == results[1], f"the same seed must give the same numbers; differ: {differences(*results)[:5]}"
+    # the IoUs in results.json are those of the checkpoint it wrote, recomputed here on the held-out scene
+    cfg = config_of(results[0])
+    model = uw.load_checkpoint(str(tmp_path / "a" / "uniworld_pretrained.pt"), cfg)
+    ev = uw.build_dataset(cfg, uw.scene_seeds(cfg, "eval"))
+    prob = torch.sigmoid(uw.predict(model, ev)).numpy()
+    for k, threshold in enumerate(pre["threshold"]):
+        pred, target = prob[:, k] > threshold, ev["occupancy"][:, k]
+        assert pre["iou"][k] == pytest.approx((pred & target).sum() / (pred | target).sum(), abs=1e-9)
 
 
 def differences(a, b, path=""):
@@ -670,38 +907,34 @@ def differences(a, b, path=""):
     return [] if a == b else [(path, a, b)]
 
 
-@pytest.mark.parametrize("name", uw.EXPERIMENTS)
+@pytest.mark.parametrize("name", [e for e in uw.EXPERIMENTS if e != "demo"])
 def test_every_experiment_runs_quick(tmp_path, name):
     out = run_cli("--experiment", name, "--quick", "--out", str(tmp_path), cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     res = json.load(open(tmp_path / name / "results.json"))
-    assert res["experiment"] == name and res["seeds"] == 1 and len(res["runs"]) == 1 and res["claims"]
-    assert "no pre-training" in res["summary"]
-    for arm, metrics in res["summary"].items():
-        assert {"semantic miou", "detection map", "detection nds"} <= set(metrics), arm
+    assert res["experiment"] == name and res["seeds"] == 1 and len(res["runs"]) == 1
+    check_claims(res, out.stdout)
+    assert {r["arm"] for r in res["summary"] if r["task"] in uw.TASKS} == {arm for arm, *_ in uw.EXPERIMENTS[name][0]}
+    assert all({"map", "nds", "mATE", "mAVE"} <= set(r) for r in res["summary"] if r["task"] == "detection")
     assert os.path.getsize(tmp_path / name / f"{name}.png") > 1000
 
 
-def test_command_line_explains_itself_and_rejects_bad_input(tmp_path):
-    help_text = run_cli("--help", cwd=tmp_path).stdout
-    for flag in (
-        "--demo",
-        "--experiment",
-        "--seed",
-        "--seeds",
-        "--device",
-        "--out",
-        "--quick",
-        "--make-data",
-        "--bench",
-        "--set",
-        "--workers",
-    ):
-        assert flag in help_text
-    bad = run_cli("--demo", "--set", "no_such_field=3", cwd=tmp_path)
-    assert bad.returncode != 0 and "no field 'no_such_field'" in bad.stderr
-    bad = run_cli("--demo", "--set", "voxel_size=[0.7,1,0.5]", cwd=tmp_path)
-    assert bad.returncode != 0 and "whole voxels" in bad.stderr
+def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path):
+    args = ("--demo", "--quick", "--seed", "3", "--workers", "0", "--set", "finetune_steps=2", "--out", "o")
+    out = run_cli(*args, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    res = json.load(open(tmp_path / "o" / "results.json"))
+    assert res["config"]["seed"] == 3 and res["config"]["finetune_steps"] == 2
+    assert {len(r["loss"]) for r in res["runs"][0] if r["task"] in uw.TASKS} == {2}  # two fine-tuning steps each
+    assert run_cli("--make-data", "d", cwd=tmp_path).returncode == 0 and (tmp_path / "d" / "scenes.npz").exists()
+    for args, message in [
+        (("--demo", "--set", "no_such_field=3"), "no field 'no_such_field'"),
+        (("--demo", "--set", "voxel_size=[0.7,1,0.5]"), "whole voxels"),
+        (("--experiment", "label-efficiency", "--seeds", "0"), "--seeds must be >= 1"),
+        (("--experiment", "no-such-experiment"), "invalid choice"),
+    ]:
+        bad = run_cli(*args, cwd=tmp_path)
+        assert bad.returncode != 0 and message in bad.stderr, (args, bad.stderr[-300:])
     if not torch.cuda.is_available():
         bad = run_cli("--demo", "--device", "cuda", cwd=tmp_path)
         assert bad.returncode != 0 and "no CUDA" in bad.stderr

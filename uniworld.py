@@ -4,7 +4,8 @@ on a laptop CPU.
 
 Paper: C. Min, "UniWorld: Autonomous Driving Pre-training via World Models"
 (2023). Lift-Splat-Shoot (LSS): Philion & Fidler, ECCV 2020. Focal loss: Lin et
-al., ICCV 2017. CenterPoint: Yin et al., CVPR 2021.
+al., ICCV 2017. CenterPoint: Yin et al., CVPR 2021. nuScenes detection metrics:
+Caesar et al., CVPR 2020 (nuscenes-devkit).
 
 Read it top to bottom; it is in the order the data flows:
 
@@ -17,15 +18,16 @@ Read it top to bottom; it is in the order the data flows:
                        boxes for the downstream tasks
     5. Datasets        scenes split by seed: unlabelled / labelled / held out
     6. Model           image encoder -> LSS lift -> splat -> BEV encoder ->
-                       occupancy decoder (paper Sec. 3.1, 3.1.1)
-    7. Loss            binary focal loss (paper Eq. 1)
+                       occupancy decoder (paper Sec. 3.1, 3.1.1) or a task head
+    7. Loss            binary focal loss (paper Eq. 1); the downstream losses
     8. Training        label-free pre-training, then fine-tuning
-    9. Metrics         IoU per horizon, moving-object IoU, mIoU, detection AP
+    9. Metrics         IoU per horizon, moving-object IoU, mIoU, nuScenes AP/NDS
    10. Plots
-   11. Experiments and command line
+   11. Demo, experiments, command line
 
 Conventions, used everywhere below:
-  * units are metres, seconds and radians;
+  * units are metres, seconds and radians; `t` is a time in seconds, `kf` a
+    keyframe index (keyframe kf is at t = kf * keyframe_dt);
   * ego frame: x forward, y left, z up, origin on the ground under the car;
     the world frame has the same handedness; poses are 4x4 homogeneous
     transforms named `a2b` (they map points in frame a to frame b);
@@ -33,15 +35,17 @@ Conventions, used everywhere below:
     (column, row) and pixel centres sit at integer coordinates;
   * voxel index = floor((p - min) / size); a point outside [0, n) on any axis
     is dropped;
-  * shape letters: B batch, N cameras, Dd depth bins, h, w feature map,
-    C channels, P points, T = 1 + future frames (index 0 = now),
-    D, H, W = the Z, Y, X voxel axes, K classes.
+  * shape letters: B batch, S samples of a dataset, N cameras, Hi, Wi image
+    pixels, h, w feature map, Dd depth bins, C channels, P points, R rays,
+    T = 1 + future frames (index 0 = now), D, H, W = the Z, Y, X voxel axes,
+    K classes, J boxes and Q spheres of a scene, M boxes of one sample.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -51,7 +55,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
+
+# Intel MKL (torch's CPU BLAS) picks code paths by memory alignment unless told not to, so the same seed could give
+# different last digits from run to run; this mode makes them repeatable, for ~5% of the training step's time.
+os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
+import torch  # noqa: E402
 import torch.nn as nn
 import torch.nn.functional as F
 
@@ -59,19 +67,11 @@ import torch.nn.functional as F
 CLASSES = ("empty", "road", "sidewalk", "terrain", "building", "vegetation", "vehicle")
 EMPTY, ROAD, SIDEWALK, TERRAIN, BUILDING, VEGETATION, VEHICLE = range(len(CLASSES))
 CLASS_COLORS = np.array(
-    [
-        [1.0, 1.0, 1.0],
-        [0.35, 0.35, 0.38],
-        [0.72, 0.70, 0.66],
-        [0.45, 0.62, 0.30],
-        [0.80, 0.45, 0.30],
-        [0.10, 0.50, 0.15],
-        [0.15, 0.35, 0.90],
-    ]
-)
-
-
+    [[1, 1, 1], [0.35, 0.35, 0.38], [0.72, 0.7, 0.66], [0.45, 0.62, 0.3], [0.8, 0.45, 0.3]]
+    + [[0.1, 0.5, 0.15], [0.15, 0.35, 0.9]]
+)  # one RGB row per class
 MAX_CARS_PER_LANE = 15  # the free slots for moving cars in the ego's lane (see make_scene)
+FEATURE_STRIDE = 4  # image pixels per feature-map cell along each axis: the image encoder's two stride-2 convolutions
 
 
 # ---- 1. Config -------------------------------------------------------------
@@ -102,12 +102,10 @@ class Config:
     # World.
     moving_cars_per_lane: int = 13  # in each of the four lanes, along the whole street (<= MAX_CARS_PER_LANE)
     # Model.
-    feature_stride: int = 4  # image pixels per feature-map cell, along each axis
     depth_bins: tuple = (1.0, 25.0, 1.0)  # (min, max, step) along the camera z axis, m; a bin stands for its centre
     image_channels: int = 32  # channels of the image encoder's trunk
     context_channels: int = 24  # C: channels of the lifted image features that are splatted into BEV
     bev_width: int = 64  # channels inside the BEV encoder
-    bev_channels: int = 64  # channels of the BEV encoder's output: decoder_channels * D (Sec. 3.1.1: C = C' * D)
     decoder_channels: int = 8  # C': channels per height level once the decoder reshapes BEV into 3D
     # Training.
     batch_size: int = 2  # samples per step (on a CPU, 2 learns more per second than 4)
@@ -124,49 +122,40 @@ class Config:
     seed: int = 0  # the one seed: scene seeds, weight initialisation and batch order derive from it
 
     def __post_init__(self):
-        def fail(name, rule):
-            raise ValueError(f"Config.{name} = {getattr(self, name)!r}: {rule}")
-
-        one_plus = "keyframes_per_scene lidar_beams lidar_azimuths feature_stride image_channels context_channels"
-        checks = [  # (fields, test, rule)
-            ("keyframe_dt lidar_range lr", lambda v: v > 0, "must be > 0"),
-            ("camera_fov back_camera_fov", lambda v: 0 < v < 180, "must lie in (0, 180) degrees"),
+        lo, hi = np.array(self.pc_range[:3], float), np.array(self.pc_range[3:], float)
+        whole = lambda x: np.allclose(x, np.round(x), rtol=0, atol=1e-6)
+        grid_ok = lambda v: len(v) == 6 and all(lo < hi) and lo[2] <= 0 < hi[2]
+        voxels_ok = lambda v: len(v) == 3 and min(v) > 0 and whole((hi - lo) / v)
+        stride_ok = lambda v: min(v) > 0 and not np.any(np.mod(v, FEATURE_STRIDE))
+        bins_ok = lambda v: 0 < v[0] < v[1] and v[2] > 0 and whole((v[1] - v[0]) / v[2])
+        rules = [  # (fields, test of each one's value, what a legal value is); the later ones rely on pc_range
+            ("pc_range", grid_ok, "(x_min, y_min, z_min, x_max, y_max, z_max) with min < max and z_min <= 0 < z_max"),
+            ("voxel_size", voxels_ok, "3 edges > 0 that split every range of pc_range into whole voxels"),
+            ("image_size", stride_ok, f"positive and divisible by the feature stride {FEATURE_STRIDE}"),
+            ("depth_bins", bins_ok, "(min, max, step) with 0 < min < max and a whole number of steps"),
+            ("fused_keyframes", lambda v: v >= 1 and v % 2 == 1, "odd and >= 1 (a window centred on the keyframe)"),
+            ("focal_alpha", lambda v: 0 <= v <= 1, "in [0, 1]; the paper's alpha = 2 is a typo for 0.25 (focal_loss)"),
+            ("camera_fov back_camera_fov", lambda v: 0 < v < 180, "in (0, 180) degrees"),
+            ("label_fraction", lambda v: 0 < v <= 1, "in (0, 1]"),
+            ("moving_cars_per_lane", lambda v: 0 <= v <= MAX_CARS_PER_LANE, f"in [0, {MAX_CARS_PER_LANE}]"),
+            ("keyframe_dt lidar_range lr", lambda v: v > 0, "> 0"),
+            ("sweeps_between future_frames pretrain_steps finetune_steps", lambda v: v >= 0, ">= 0"),
+            ("weight_decay focal_gamma", lambda v: v >= 0, ">= 0"),
             (
-                "sweeps_between future_frames pretrain_steps finetune_steps weight_decay",
-                lambda v: v >= 0,
-                "must be >= 0",
-            ),
-            (
-                one_plus + " bev_width decoder_channels batch_size pretrain_scenes labelled_scenes eval_scenes",
+                "keyframes_per_scene lidar_beams lidar_azimuths image_channels context_channels",
                 lambda v: v >= 1,
-                "must be >= 1",
+                ">= 1",
             ),
-            ("fused_keyframes", lambda v: v >= 1 and v % 2 == 1, "must be odd and >= 1 (a window centred on t)"),
-            ("moving_cars_per_lane", lambda v: 0 <= v <= MAX_CARS_PER_LANE, f"must lie in [0, {MAX_CARS_PER_LANE}]"),
-            ("label_fraction", lambda v: 0 < v <= 1, "must lie in (0, 1]"),
-            ("focal_alpha", lambda v: 0 <= v <= 1, "must lie in [0, 1]; the paper's alpha = 2 is a typo for 0.25"),
-            ("focal_gamma", lambda v: v >= 0, "must be >= 0; the paper's gamma = 0.25 is a typo for 2"),
+            (
+                "bev_width decoder_channels batch_size pretrain_scenes labelled_scenes eval_scenes",
+                lambda v: v >= 1,
+                ">= 1",
+            ),
         ]
-        for names, test, rule in checks:
+        for names, legal, rule in rules:
             for name in names.split():
-                if not test(getattr(self, name)):
-                    fail(name, rule)
-        lo, hi = np.array(self.pc_range[:3]), np.array(self.pc_range[3:])
-        if len(self.pc_range) != 6 or np.any(lo >= hi):
-            fail("pc_range", "must be (x_min, y_min, z_min, x_max, y_max, z_max) with every min < max")
-        size = np.array(self.voxel_size, float)
-        if size.shape != (3,) or size.min() <= 0 or np.abs((hi - lo) / size - np.round((hi - lo) / size)).max() > 1e-6:
-            ranges = " x ".join(f"{v:g}" for v in hi - lo)
-            fail("voxel_size", f"must be 3 positive edges that divide the ranges {ranges} m into whole voxels")
-        if min(self.image_size) < 1 or np.any(np.mod(self.image_size, self.feature_stride)):
-            fail("image_size", f"must be positive and divisible by feature_stride = {self.feature_stride}")
-        if not self.pc_range[2] <= 0 < self.pc_range[5]:
-            fail("pc_range", "must hold the ground: z_min <= 0 < z_max")
-        d0, d1, ds = self.depth_bins
-        if not 0 < d0 < d1 or ds <= 0 or abs((d1 - d0) / ds - round((d1 - d0) / ds)) > 1e-6:
-            fail("depth_bins", "must be (min, max, step) with 0 < min < max and a whole number of steps")
-        if self.bev_channels != self.decoder_channels * self.grid_shape[0]:
-            fail("bev_channels", f"must be decoder_channels * D = {self.decoder_channels} * {self.grid_shape[0]}")
+                if not legal(getattr(self, name)):
+                    raise ValueError(f"Config.{name} = {getattr(self, name)!r}: must be {rule}")
 
     @property
     def grid_shape(self) -> tuple:
@@ -181,13 +170,19 @@ class Config:
 
     @property
     def num_depth_bins(self) -> int:
+        """Dd."""
         d0, d1, ds = self.depth_bins
         return round((d1 - d0) / ds)
 
     @property
     def feature_size(self) -> tuple:
         """(h, w) of the image feature map."""
-        return self.image_size[0] // self.feature_stride, self.image_size[1] // self.feature_stride
+        return self.image_size[0] // FEATURE_STRIDE, self.image_size[1] // FEATURE_STRIDE
+
+    @property
+    def bev_channels(self) -> int:
+        """Channels of the BEV encoder's output, C' * D: the decoder reads them as C' channels at D heights."""
+        return self.decoder_channels * self.grid_shape[0]
 
 
 # ---- 2. Toy world -----------------------------------------------------------
@@ -222,33 +217,38 @@ class Scene:
 
     road_origin: np.ndarray  # (2,) world xy of road coordinate s = l = 0
     road_yaw: float  # heading of the +s direction, rad
-    box_center: np.ndarray  # (K, 3) box centres at time 0
-    box_half: np.ndarray  # (K, 3) half extents along the box's own x, y, z
-    box_yaw: np.ndarray  # (K,) heading of the box's x axis
-    box_velocity: np.ndarray  # (K, 2) world xy velocity, m/s (0 = static)
-    box_color: np.ndarray  # (K, 3) RGB in [0, 1]
-    box_class: np.ndarray  # (K,) class ids
-    sphere_center: np.ndarray  # (M, 3)
-    sphere_radius: np.ndarray  # (M,)
-    sphere_color: np.ndarray  # (M, 3)
+    box_center: np.ndarray  # (J, 3) box centres at time 0
+    box_half: np.ndarray  # (J, 3) half extents along the box's own x, y, z
+    box_yaw: np.ndarray  # (J,) heading of the box's x axis
+    box_velocity: np.ndarray  # (J, 2) world xy velocity, m/s (0 = static)
+    box_color: np.ndarray  # (J, 3) RGB in [0, 1]
+    box_class: np.ndarray  # (J,) class ids
+    sphere_center: np.ndarray  # (Q, 3)
+    sphere_radius: np.ndarray  # (Q,)
+    sphere_color: np.ndarray  # (Q, 3)
     ego_speed: float = 6.0  # m/s along +s
     ego_lane: float = -1.75  # l of the ego's lane centre
     weave: tuple = (0.0, 1.0, 0.0)  # (amplitude m, angular frequency rad/s, phase rad)
     seed: int = -1
 
 
+def rotate_yaw(v, yaw):
+    """Rotate vectors v (..., 2) or (..., 3) by `yaw` radians about the z axis (yaw broadcasts against v[..., 0])."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, y = v[..., 0], v[..., 1]
+    xy = [c * x - s * y, s * x + c * y]
+    return np.stack(xy + ([np.broadcast_to(v[..., 2], xy[0].shape)] if v.shape[-1] == 3 else []), -1)
+
+
 def road_to_world(scene: Scene, s, l):
     """Road coordinates (arrays) -> world xy, shape (..., 2)."""
-    c, sn = math.cos(scene.road_yaw), math.sin(scene.road_yaw)
-    s, l = np.asarray(s, float), np.asarray(l, float)
-    return scene.road_origin + np.stack([s * c - l * sn, s * sn + l * c], -1)
+    return scene.road_origin + rotate_yaw(np.stack(np.broadcast_arrays(s, l), -1).astype(float), scene.road_yaw)
 
 
 def world_to_road(scene: Scene, xy):
     """World xy (..., 2) -> road coordinates (s, l)."""
-    c, sn = math.cos(scene.road_yaw), math.sin(scene.road_yaw)
-    d = np.asarray(xy) - scene.road_origin
-    return d[..., 0] * c + d[..., 1] * sn, -d[..., 0] * sn + d[..., 1] * c
+    sl = rotate_yaw(np.asarray(xy) - scene.road_origin, -scene.road_yaw)
+    return sl[..., 0], sl[..., 1]
 
 
 def make_scene(cfg: Config, seed: int) -> Scene:
@@ -300,8 +300,8 @@ def make_scene(cfg: Config, seed: int) -> Scene:
 
 
 def ego_pose(scene: Scene, t: float) -> np.ndarray:
-    """ego2world (4, 4) at time t seconds: position on the weaving lane,
-    heading along the velocity (derivative of the path)."""
+    """ego2world (4, 4) at time t: position on the weaving lane, heading along
+    the velocity (the derivative of the path)."""
     amp, omega, phase = scene.weave
     s = scene.ego_speed * t
     l = scene.ego_lane + amp * math.sin(omega * t + phase)
@@ -314,7 +314,7 @@ def ego_pose(scene: Scene, t: float) -> np.ndarray:
 
 
 def boxes_at(scene: Scene, t: float) -> np.ndarray:
-    """Box centres (K, 3) at time t seconds."""
+    """Box centres (J, 3) at time t."""
     c = scene.box_center.copy()
     c[:, :2] += scene.box_velocity * t
     return c
@@ -329,15 +329,15 @@ def ground_class(scene: Scene, xy) -> np.ndarray:
 # ---- 3. Sensors -------------------------------------------------------------
 # One ray caster serves the cameras and the LiDAR, so a LiDAR return projected
 # into a camera lands where that camera sees the same surface. A ray is
-# o + t d; camera rays use d = R K^-1 [u, v, 1], whose camera-z component is 1,
-# so the hit's t is directly the depth along the camera z axis; LiDAR rays use
-# unit d, so t is the range.
+# o + s d; camera rays use d = R K^-1 [u, v, 1], whose camera-z component is 1,
+# so the hit's s is directly the depth along the camera z axis; LiDAR rays use
+# unit d, so s is the range.
 
 CULL_RADIUS = 45.0  # solids farther than this from the ego are skipped, m
 
 
 def _in_cone(origin, dirs, centers, radii):
-    """Which bounding spheres (centers (K, 3), radii (K,)) the bundle of rays
+    """Which bounding spheres (centers (J, 3), radii (J,)) the bundle of rays
     can reach: near enough, and inside the cone around the rays' mean direction."""
     unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     axis = unit.mean(0)
@@ -353,86 +353,75 @@ def _in_cone(origin, dirs, centers, radii):
 
 
 def cast_rays(scene: Scene, t: float, origin: np.ndarray, dirs: np.ndarray):
-    """Nearest hit of rays o + s d (world frame) at time t.
+    """Nearest hit of rays o + s d (world frame) at time t: the ground plane,
+    then boxes, then spheres, each overwriting the hits it is nearer than.
 
     origin (3,), dirs (R, 3). Returns s (R,) (inf on a miss), class id (R,),
     unit surface normal (R, 3) and base colour (R, 3).
     """
     R = len(dirs)
-    hit = np.full(R, np.inf)
-    cls = np.zeros(R, int)
-    normal = np.zeros((R, 3))
-    color = np.zeros((R, 3))
     with np.errstate(divide="ignore", invalid="ignore"):
-        s_ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)  # the plane z = 0
-    hit[:] = s_ground
-    normal[:, 2] = 1.0
+        ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)  # the plane z = 0
+    hit = dict(s=ground, cls=np.zeros(R, int), normal=np.tile([0.0, 0.0, 1.0], (R, 1)), color=np.zeros((R, 3)))
+    _hit_boxes(scene, t, origin, dirs, hit)
+    _hit_spheres(scene, origin, dirs, hit)
+    on_ground = np.isfinite(hit["s"]) & (hit["cls"] == 0)
+    p = origin + hit["s"][on_ground, None] * dirs[on_ground]
+    hit["cls"][on_ground] = ground_class(scene, p[:, :2])
+    hit["color"][on_ground] = _ground_texture(scene, p[:, :2], hit["cls"][on_ground])
+    return hit["s"], hit["cls"], hit["normal"], hit["color"]
 
+
+def _hit_boxes(scene: Scene, t: float, origin, dirs, hit: dict):
+    """Slab test of the rays against the yawed boxes near them, in each box's own frame."""
     centers = boxes_at(scene, t)
-    near = _in_cone(origin, dirs, centers, np.linalg.norm(scene.box_half, axis=1))
-    if near.any():  # slab test, in each box's own frame
-        c, half, yaw = centers[near], scene.box_half[near], scene.box_yaw[near]
-        cos, sin = np.cos(yaw), np.sin(yaw)
-        rel = origin - c  # (K, 3)
-        o_loc = np.stack([cos * rel[:, 0] + sin * rel[:, 1], -sin * rel[:, 0] + cos * rel[:, 1], rel[:, 2]], -1)
-        d_loc = [
-            dirs[:, :1] * cos + dirs[:, 1:2] * sin,
-            -dirs[:, :1] * sin + dirs[:, 1:2] * cos,
-            np.broadcast_to(dirs[:, 2:3], (R, len(c))),
-        ]  # x, y, z in every box's frame, each (R, K)
-        enter, s_out = [], np.inf  # per axis, where the ray enters that axis' slab, (R, K); where it leaves the box
-        for a in range(3):
-            d = np.where(np.abs(d_loc[a]) < 1e-12, 1e-12, d_loc[a])
-            t1, t2 = (-half[:, a] - o_loc[:, a]) / d, (half[:, a] - o_loc[:, a]) / d
-            enter.append(np.minimum(t1, t2))
-            s_out = np.minimum(s_out, np.maximum(t1, t2))
-        s_in = np.maximum(np.maximum(enter[0], enter[1]), enter[2])
-        s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
-        k = s_in.argmin(1)
-        s_box = s_in[np.arange(R), k]
-        better = s_box < hit
-        if better.any():
-            r, kb = np.nonzero(better)[0], k[better]
-            d_hit = np.stack([d_loc[a][r, kb] for a in range(3)], -1)  # (Rh, 3) local directions
-            axis = np.stack([enter[a][r, kb] for a in range(3)], -1).argmax(-1)  # the face the ray entered by
-            n_loc = np.zeros((len(r), 3))
-            n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
-            cb, sb = cos[kb], sin[kb]
-            normal[r] = np.stack(
-                [cb * n_loc[:, 0] - sb * n_loc[:, 1], sb * n_loc[:, 0] + cb * n_loc[:, 1], n_loc[:, 2]], -1
-            )
-            hit[r] = s_box[r]
-            idx = np.nonzero(near)[0][kb]
-            cls[r] = scene.box_class[idx]
-            color[r] = _box_texture(
-                scene.box_color[idx], scene.box_class[idx], n_loc, o_loc[kb] + s_box[r, None] * d_hit, half[kb]
-            )
+    near = np.nonzero(_in_cone(origin, dirs, centers, np.linalg.norm(scene.box_half, axis=1)))[0]
+    if not len(near):
+        return
+    half, yaw = scene.box_half[near], scene.box_yaw[near]
+    o_loc = rotate_yaw(origin - centers[near], -yaw)  # (J', 3): the rays' origin in every box's frame
+    d_loc = rotate_yaw(dirs[:, None], -yaw)  # (R, J', 3): every ray's direction in every box's frame
+    d = np.where(np.abs(d_loc) < 1e-12, 1e-12, d_loc)
+    s1, s2 = (-half - o_loc) / d, (half - o_loc) / d  # (R, J', 3): where the ray crosses each slab's two planes
+    enter = np.minimum(s1, s2)
+    s_in, s_out = enter.max(-1), np.maximum(s1, s2).min(-1)  # (R, J'): where the ray enters and leaves the box
+    s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
+    k = s_in.argmin(1)  # the nearest box of every ray
+    s = s_in[np.arange(len(dirs)), k]
+    r = np.nonzero(s < hit["s"])[0]  # the rays whose nearest hit so far is this box
+    k = k[r]
+    d_hit = d_loc[r, k]  # (R', 3) local directions
+    axis = enter[r, k].argmax(-1)  # the face the ray entered by
+    n_loc = np.zeros((len(r), 3))
+    n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
+    hit["s"][r] = s[r]
+    hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
+    hit["cls"][r] = scene.box_class[near[k]]
+    p_loc = o_loc[k] + s[r, None] * d_hit
+    hit["color"][r] = _box_texture(scene.box_color[near[k]], scene.box_class[near[k]], n_loc, p_loc, half[k])
 
+
+def _hit_spheres(scene: Scene, origin, dirs, hit: dict):
+    """Nearest intersection of the rays with the (static) spheres near them: |o + s d - c| = r."""
     near = _in_cone(origin, dirs, scene.sphere_center, scene.sphere_radius)
-    if near.any():
-        c, rad = scene.sphere_center[near], scene.sphere_radius[near]
-        oc = origin - c  # (M, 3)
-        a = (dirs**2).sum(1)[:, None]  # (R, 1)
-        b = dirs @ oc.T  # (R, M)
-        disc = b**2 - a * ((oc**2).sum(1) - rad**2)
-        s_sph = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
-        s_sph = np.where(s_sph > 0, s_sph, np.inf)
-        k = s_sph.argmin(1)
-        s_sph = s_sph[np.arange(R), k]
-        better = s_sph < hit
-        if better.any():
-            p = origin + s_sph[better, None] * dirs[better]
-            normal[better] = (p - c[k[better]]) / rad[k[better], None]
-            hit[better] = s_sph[better]
-            cls[better] = VEGETATION
-            leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
-            color[better] = scene.sphere_color[near][k[better]] * leaf[:, None]
-
-    ground = np.isfinite(hit) & (cls == 0)
-    p = origin + hit[ground, None] * dirs[ground]
-    cls[ground] = ground_class(scene, p[:, :2])
-    color[ground] = _ground_texture(scene, p[:, :2], cls[ground])
-    return hit, cls, normal, color
+    if not near.any():
+        return
+    c, rad = scene.sphere_center[near], scene.sphere_radius[near]
+    oc = origin - c  # (Q', 3)
+    a = (dirs**2).sum(1)[:, None]  # (R, 1)
+    b = dirs @ oc.T  # (R, Q')
+    disc = b**2 - a * ((oc**2).sum(1) - rad**2)
+    s = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    s = np.where(s > 0, s, np.inf)
+    k = s.argmin(1)
+    s = s[np.arange(len(dirs)), k]
+    r = s < hit["s"]
+    p = origin + s[r, None] * dirs[r]
+    hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
+    hit["s"][r] = s[r]
+    hit["cls"][r] = VEGETATION
+    leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
+    hit["color"][r] = scene.sphere_color[near][k[r]] * leaf[:, None]
 
 
 def _box_texture(base, cls, n_loc, p_loc, half):
@@ -444,9 +433,10 @@ def _box_texture(base, cls, n_loc, p_loc, half):
     win = bld & ((p_loc[:, 2] + half[:, 2]) % 3.0 > 1.2) & ((along % 2.5) > 1.0) & (p_loc[:, 2] + half[:, 2] > 1.0)
     col[win] = [0.25, 0.30, 0.40]
     car = side & (cls == VEHICLE)
-    col[car & (p_loc[:, 2] > 0.15 * half[:, 2])] *= 0.45  # glass
-    col[car & (n_loc[:, 0] > 0.5) & (p_loc[:, 2] < 0.15 * half[:, 2])] = [1.0, 0.95, 0.7]  # headlights: front
-    col[car & (n_loc[:, 0] < -0.5) & (p_loc[:, 2] < 0.15 * half[:, 2])] = [0.9, 0.05, 0.05]  # tail lights: back
+    low = p_loc[:, 2] < 0.15 * half[:, 2]
+    col[car & ~low] *= 0.45  # glass
+    col[car & (n_loc[:, 0] > 0.5) & low] = [1.0, 0.95, 0.7]  # headlights: front
+    col[car & (n_loc[:, 0] < -0.5) & low] = [0.9, 0.05, 0.05]  # tail lights: back
     return col
 
 
@@ -475,16 +465,16 @@ def camera_rig(cfg: Config):
         ("back_right", -0.6, -0.5, 1.5, -110.0, cfg.camera_fov),
     ]
     hgt, wid = cfg.image_size
-    K = np.zeros((6, 3, 3))
+    intrinsics = np.zeros((6, 3, 3))
     cam2ego = np.tile(np.eye(4), (6, 1, 1))
     for i, (_, x, y, z, yaw, fov) in enumerate(rig):
         f = (wid / 2) / math.tan(math.radians(fov) / 2)  # the image spans u in [-0.5, wid - 0.5]
-        K[i] = [[f, 0, (wid - 1) / 2], [0, f, (hgt - 1) / 2], [0, 0, 1]]
+        intrinsics[i] = [[f, 0, (wid - 1) / 2], [0, f, (hgt - 1) / 2], [0, 0, 1]]
         c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
         # columns: the camera's x (right), y (down) and z (forward) axes in the ego frame
         cam2ego[i, :3, :3] = [[s, 0, c], [-c, 0, s], [0, -1, 0]]
         cam2ego[i, :3, 3] = [x, y, z]
-    return K, cam2ego, [r[0] for r in rig]
+    return intrinsics, cam2ego, [r[0] for r in rig]
 
 
 LIDAR_HEIGHT = 1.8  # m, the LiDAR spins on the roof at ego (0, 0, 1.8)
@@ -499,34 +489,34 @@ def lidar_dirs(cfg: Config) -> np.ndarray:
 
 
 def lidar_sweep(scene: Scene, t: float, cfg: Config):
-    """One LiDAR revolution at time t seconds (taken as instantaneous).
+    """One LiDAR revolution at time t (taken as instantaneous).
 
     Returns points (P, 3) in the ego frame at t and their class ids (P,).
     """
     pose = ego_pose(scene, t)
     origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
     d_ego = lidar_dirs(cfg)
-    rng, cls = np.empty(len(d_ego)), np.empty(len(d_ego), int)
+    dist, cls = np.empty(len(d_ego)), np.empty(len(d_ego), int)
     for sector in np.array_split(np.arange(len(d_ego)).reshape(cfg.lidar_beams, -1), 8, axis=1):
         sector = sector.ravel()  # cast 45 degree sectors separately, so that culling works
-        rng[sector], cls[sector], _, _ = cast_rays(scene, t, origin, d_ego[sector] @ pose[:3, :3].T)
-    ok = rng < cfg.lidar_range
-    return d_ego[ok] * rng[ok, None] + [0, 0, LIDAR_HEIGHT], cls[ok]
+        dist[sector], cls[sector], _, _ = cast_rays(scene, t, origin, d_ego[sector] @ pose[:3, :3].T)
+    ok = dist < cfg.lidar_range
+    return d_ego[ok] * dist[ok, None] + [0, 0, LIDAR_HEIGHT], cls[ok]
 
 
-def render_cameras(scene: Scene, t: int, cfg: Config) -> dict:
-    """The six cameras at keyframe t (render_frame without the LiDAR)."""
-    tsec = t * cfg.keyframe_dt
-    pose = ego_pose(scene, tsec)
-    K, cam2ego, _ = camera_rig(cfg)
+def render_cameras(scene: Scene, kf: int, cfg: Config) -> dict:
+    """The six cameras at keyframe kf (render_frame without the LiDAR)."""
+    t = kf * cfg.keyframe_dt
+    pose = ego_pose(scene, t)
+    intrinsics, cam2ego, _ = camera_rig(cfg)
     hgt, wid = cfg.image_size
     v, u = np.meshgrid(np.arange(hgt), np.arange(wid), indexing="ij")
-    pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (H*W, 3) pixel centres
+    pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
     images, depth = [], []
-    for i in range(len(K)):
+    for i in range(len(intrinsics)):
         cam2world = pose @ cam2ego[i]
-        d = (pix @ np.linalg.inv(K[i]).T) @ cam2world[:3, :3].T  # (H*W, 3), camera-z component 1
-        z, _, normal, color = cast_rays(scene, tsec, cam2world[:3, 3], d)
+        d = (pix @ np.linalg.inv(intrinsics[i]).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
+        z, _, normal, color = cast_rays(scene, t, cam2world[:3, 3], d)
         length = np.linalg.norm(d, axis=1)  # metres per unit of depth along each ray
         light = 0.45 + 0.55 * np.clip(normal @ SUN, 0, 1)
         fog = np.exp(-np.where(np.isfinite(z), z * length, np.inf) / 60.0)[:, None]
@@ -534,25 +524,22 @@ def render_cameras(scene: Scene, t: int, cfg: Config) -> dict:
         rgb = np.where(np.isfinite(z)[:, None], (color * light[:, None]) * fog + sky * (1 - fog), sky)
         images.append(rgb.reshape(hgt, wid, 3).transpose(2, 0, 1))
         depth.append(z.reshape(hgt, wid))
+    frame = dict(intrinsics=intrinsics.astype(np.float32), cam2ego=cam2ego.astype(np.float32), ego2world=pose)
     return dict(
-        images=np.clip(np.stack(images), 0, 1).astype(np.float32),
-        depth=np.stack(depth).astype(np.float32),
-        intrinsics=K.astype(np.float32),
-        cam2ego=cam2ego.astype(np.float32),
-        ego2world=pose,
+        frame, images=np.clip(np.stack(images), 0, 1).astype(np.float32), depth=np.stack(depth).astype(np.float32)
     )
 
 
-def render_frame(scene: Scene, t: int, cfg: Config) -> dict:
-    """Sensor data of keyframe t: six shaded images, depth maps, LiDAR, poses.
+def render_frame(scene: Scene, kf: int, cfg: Config) -> dict:
+    """Sensor data of keyframe kf: six shaded images, depth maps, LiDAR, poses.
 
-    Returns images (N, 3, H, W) float32 in [0, 1]; depth (N, H, W) metres along
-    each camera's z axis (inf = nothing hit); intrinsics (N, 3, 3); cam2ego
-    (N, 4, 4); lidar (P, 3) ego frame; lidar_labels (P,); ego2world (4, 4).
+    Returns images (N, 3, Hi, Wi) float32 in [0, 1]; depth (N, Hi, Wi) metres
+    along each camera's z axis (inf = nothing hit); intrinsics (N, 3, 3);
+    cam2ego (N, 4, 4); lidar (P, 3) ego frame; lidar_labels (P,); ego2world (4, 4).
     """
-    frame = render_cameras(scene, t, cfg)
-    frame["lidar"], frame["lidar_labels"] = lidar_sweep(scene, t * cfg.keyframe_dt, cfg)
-    frame["lidar"] = frame["lidar"].astype(np.float32)
+    frame = render_cameras(scene, kf, cfg)
+    lidar, frame["lidar_labels"] = lidar_sweep(scene, kf * cfg.keyframe_dt, cfg)
+    frame["lidar"] = lidar.astype(np.float32)
     return frame
 
 
@@ -567,29 +554,29 @@ def render_frame(scene: Scene, t: int, cfg: Config) -> dict:
 # standing in for human annotation.
 
 
-def fuse_lidar(scene: Scene, t: int, cfg: Config, num_keyframes=None, frame=None, cache=None, with_labels=False):
-    """LiDAR of `num_keyframes` keyframes centred on keyframe t, plus the sweeps
-    between them, in the ego frame of keyframe `frame` (default t).
+def fuse_lidar(scene: Scene, kf: int, cfg: Config, num_keyframes=None, ego_kf=None, cache=None, with_labels=False):
+    """LiDAR of `num_keyframes` keyframes centred on keyframe kf, plus the sweeps
+    between them, in the ego frame of keyframe `ego_kf` (default kf).
 
     Returns points (P, 3), and their class ids (P,) if `with_labels`. Pass the
     same `cache` dict for calls on one scene to cast every sweep only once.
     """
     n = cfg.fused_keyframes if num_keyframes is None else num_keyframes
     if n < 1 or n % 2 == 0:
-        raise ValueError(f"num_keyframes = {n}: must be odd and >= 1 (a window centred on keyframe t)")
+        raise ValueError(f"num_keyframes = {n}: must be odd and >= 1 (a window centred on keyframe kf)")
     half, per = (n - 1) // 2, cfg.sweeps_between + 1
     cache = {} if cache is None else cache
-    world2frame = np.linalg.inv(ego_pose(scene, (t if frame is None else frame) * cfg.keyframe_dt))
+    world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
     points, labels = [], []
-    for k in range((t - half) * per, (t + half) * per + 1):  # sweep k is at time k * dt / per
-        if k not in cache:
-            tsec = k * cfg.keyframe_dt / per
-            p, c = lidar_sweep(scene, tsec, cfg)
-            pose = ego_pose(scene, tsec)
-            cache[k] = (p @ pose[:3, :3].T + pose[:3, 3], c)  # ego(t_k) -> world
-        points.append(cache[k][0])
-        labels.append(cache[k][1])
-    points = np.concatenate(points) @ world2frame[:3, :3].T + world2frame[:3, 3]  # world -> ego(frame)
+    for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
+        if sweep not in cache:
+            t = sweep * cfg.keyframe_dt / per
+            p, c = lidar_sweep(scene, t, cfg)
+            pose = ego_pose(scene, t)
+            cache[sweep] = (p @ pose[:3, :3].T + pose[:3, 3], c)  # ego(t) -> world
+        points.append(cache[sweep][0])
+        labels.append(cache[sweep][1])
+    points = np.concatenate(points) @ world2ego[:3, :3].T + world2ego[:3, 3]  # world -> ego(ego_kf)
     return (points, np.concatenate(labels)) if with_labels else points
 
 
@@ -606,11 +593,11 @@ def voxelize(points: np.ndarray, cfg: Config) -> np.ndarray:
     return grid
 
 
-def occupancy_targets(scene: Scene, t: int, cfg: Config, cache: dict | None = None) -> np.ndarray:
-    """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes t, t+1,
-    ..., t+F, every one in the ego frame of keyframe t."""
+def occupancy_targets(scene: Scene, kf: int, cfg: Config, cache: dict | None = None) -> np.ndarray:
+    """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes kf, kf+1,
+    ..., kf+F, every one in the ego frame of keyframe kf."""
     cache = {} if cache is None else cache
-    frames = [fuse_lidar(scene, t + k, cfg, frame=t, cache=cache) for k in range(1 + cfg.future_frames)]
+    frames = [fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache) for k in range(1 + cfg.future_frames)]
     return np.stack([voxelize(points, cfg) for points in frames])
 
 
@@ -625,26 +612,24 @@ def voxel_centers(cfg: Config) -> np.ndarray:
     return lo + (np.stack([ix, iy, iz], -1) + 0.5) * size
 
 
-def label_grid(scene: Scene, tsec: float, frame_pose: np.ndarray, cfg: Config, moving_only: bool = False) -> np.ndarray:
+def label_grid(scene: Scene, t: float, ego2world: np.ndarray, cfg: Config, moving_only: bool = False) -> np.ndarray:
     """Class id (D, H, W) of the solid at every voxel centre, with the objects
-    where they are at time `tsec` and the grid in the ego frame `frame_pose`
-    (ego2world). The ground layer takes the ground's class (road, sidewalk,
-    terrain); solids override it. `moving_only` keeps only moving boxes."""
-    p = voxel_centers(cfg) @ frame_pose[:3, :3].T + frame_pose[:3, 3]  # (D, H, W, 3) world
+    where they are at time t and the grid in the ego frame `ego2world`. The
+    ground layer takes the ground's class (road, sidewalk, terrain); solids
+    override it. `moving_only` keeps only moving boxes."""
+    p = voxel_centers(cfg) @ ego2world[:3, :3].T + ego2world[:3, 3]  # (D, H, W, 3) world
     out = np.zeros(cfg.grid_shape, np.int64)
     if not moving_only:
         out[cfg.ground_layer] = ground_class(scene, p[cfg.ground_layer, ..., :2])
     reach = np.linalg.norm(np.array(cfg.pc_range[3:5]) - cfg.pc_range[:2]) / 2  # grid centre to corner
-    grid_center = (frame_pose @ [*(np.add(cfg.pc_range[:3], cfg.pc_range[3:]) / 2), 1])[:2]
-    centers = boxes_at(scene, tsec)
+    grid_center = (ego2world @ [*(np.add(cfg.pc_range[:3], cfg.pc_range[3:]) / 2), 1])[:2]
+    centers = boxes_at(scene, t)
     keep = np.linalg.norm(centers[:, :2] - grid_center, axis=1) < reach + np.linalg.norm(scene.box_half, axis=1)
     if moving_only:
         keep &= np.linalg.norm(scene.box_velocity, axis=1) > 0
-    for k in np.nonzero(keep)[0]:
-        c, s = math.cos(scene.box_yaw[k]), math.sin(scene.box_yaw[k])
-        rel = p - centers[k]
-        loc = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1)
-        out[np.all((loc >= -scene.box_half[k]) & (loc < scene.box_half[k]), -1)] = scene.box_class[k]
+    for j in np.nonzero(keep)[0]:
+        loc = rotate_yaw(p - centers[j], -scene.box_yaw[j])  # voxel centres in the box's frame
+        out[np.all((loc >= -scene.box_half[j]) & (loc < scene.box_half[j]), -1)] = scene.box_class[j]
     if not moving_only:
         for c, r in zip(scene.sphere_center, scene.sphere_radius):
             if np.linalg.norm(c[:2] - grid_center) < reach + r:
@@ -652,41 +637,37 @@ def label_grid(scene: Scene, tsec: float, frame_pose: np.ndarray, cfg: Config, m
     return out
 
 
-def semantic_targets(scene: Scene, t: int, cfg: Config) -> np.ndarray:
-    """Dense semantic occupancy (D, H, W) of keyframe t, class ids in the ego
+def semantic_targets(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
+    """Dense semantic occupancy (D, H, W) of keyframe kf, class ids in the ego
     frame: the "human annotation" a labelled dataset would provide."""
-    return label_grid(scene, t * cfg.keyframe_dt, ego_pose(scene, t * cfg.keyframe_dt), cfg)
+    return label_grid(scene, kf * cfg.keyframe_dt, ego_pose(scene, kf * cfg.keyframe_dt), cfg)
 
 
-def moving_masks(scene: Scene, t: int, cfg: Config) -> np.ndarray:
+def moving_masks(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     """(T, D, H, W) bool: where moving-object IoU is counted. Horizon k: the
-    voxels a moving object fills at keyframe t or at t + k (ego frame of t),
+    voxels a moving object fills at keyframe kf or at kf + k (ego frame of kf),
     widened by MOVING_MARGIN voxels in x and y. Without the margin, nearly all
     counted voxels are occupied in the (smeared) target, and predicting "all
     occupied" would beat any forecast; with it, free space around the cars
     counts too, so a blurry or a stale forecast pays. The ground layer is left
     out: the road under a car is occupied whether or not the car is there."""
-    pose = ego_pose(scene, t * cfg.keyframe_dt)
-    now = label_grid(scene, t * cfg.keyframe_dt, pose, cfg, moving_only=True) > 0
-    later = [label_grid(scene, (t + k) * cfg.keyframe_dt, pose, cfg, True) for k in range(1, 1 + cfg.future_frames)]
-    masks = np.stack([now] + [now | (m > 0) for m in later])  # (T, D, H, W)
-    r, (_, H, W) = MOVING_MARGIN, cfg.grid_shape
-    padded = np.pad(masks, ((0, 0), (0, 0), (r, r), (r, r)))
-    shifts = [
-        padded[..., r + dy : r + dy + H, r + dx : r + dx + W] for dy in range(-r, r + 1) for dx in range(-r, r + 1)
-    ]
-    masks = np.any(shifts, axis=0)
+    pose = ego_pose(scene, kf * cfg.keyframe_dt)
+    times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
+    filled = [label_grid(scene, t, pose, cfg, moving_only=True) > 0 for t in times]  # T x (D, H, W)
+    masks = np.stack([filled[0] | later for later in filled])  # (T, D, H, W): filled now, or at the horizon
+    r = MOVING_MARGIN  # a (2r + 1) x (2r + 1) max-pool over y and x widens every mask by r cells
+    masks = F.max_pool2d(torch.from_numpy(masks).float(), 2 * r + 1, 1, r).bool().numpy()
     masks[:, cfg.ground_layer] = False
     return masks
 
 
-def vehicle_boxes(scene: Scene, t: int, cfg: Config) -> np.ndarray:
-    """Vehicles whose centre lies in the grid at keyframe t, in its ego frame:
+def vehicle_boxes(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
+    """Vehicles whose centre lies in the grid at keyframe kf, in its ego frame:
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
-    pose = ego_pose(scene, t * cfg.keyframe_dt)
+    pose = ego_pose(scene, kf * cfg.keyframe_dt)
     world2ego = np.linalg.inv(pose)
-    c = boxes_at(scene, t * cfg.keyframe_dt) @ world2ego[:3, :3].T + world2ego[:3, 3]
+    c = boxes_at(scene, kf * cfg.keyframe_dt) @ world2ego[:3, :3].T + world2ego[:3, 3]
     x0, y0, _, x1, y1, _ = cfg.pc_range
     keep = (scene.box_class == VEHICLE) & (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)
     ego_yaw = math.atan2(pose[1, 0], pose[0, 0])
@@ -703,43 +684,34 @@ def vehicle_boxes(scene: Scene, t: int, cfg: Config) -> np.ndarray:
 # are not).
 
 LABELS = ("occupancy", "semantic", "moving", "boxes")
-
 MAX_BOXES = 32  # boxes per sample are padded with NaN rows to this many
 
 
 def scene_seeds(cfg: Config, pool: str) -> list:
     """Disjoint scene seeds for the pools 'pretrain', 'labelled' and 'eval'."""
-    offset, count = {
-        "pretrain": (0, cfg.pretrain_scenes),
-        "labelled": (100_000, cfg.labelled_scenes),
-        "eval": (200_000, cfg.eval_scenes),
-    }[pool]
+    offset = dict(pretrain=0, labelled=100_000, eval=200_000)[pool]
+    count = dict(pretrain=cfg.pretrain_scenes, labelled=cfg.labelled_scenes, eval=cfg.eval_scenes)[pool]
     return [cfg.seed * 1_000_000 + offset + i for i in range(count)]
 
 
 def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
-    """Every keyframe of the scene `seed`, stacked: images (S, N, 3, H, W)
+    """Every keyframe of the scene `seed`, stacked: images (S, N, 3, Hi, Wi)
     uint8, intrinsics (S, N, 3, 3), cam2ego (S, N, 4, 4), and the labels asked
     for: occupancy (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving
     (S, T, D, H, W) bool, boxes (S, MAX_BOXES, 9) NaN-padded."""
     scene, cache, out = make_scene(cfg, seed), {}, {}
-    for t in range(cfg.keyframes_per_scene):
-        frame = render_cameras(scene, t, cfg)
-        sample = dict(
-            images=np.round(frame["images"] * 255).astype(np.uint8),
-            intrinsics=frame["intrinsics"],
-            cam2ego=frame["cam2ego"],
-            scene=np.int64(seed),
-            keyframe=np.int64(t),
-        )
+    for kf in range(cfg.keyframes_per_scene):
+        frame = render_cameras(scene, kf, cfg)
+        sample = dict(images=np.round(frame["images"] * 255).astype(np.uint8), scene=np.int64(seed), keyframe=kf)
+        sample.update(intrinsics=frame["intrinsics"], cam2ego=frame["cam2ego"])
         if "occupancy" in labels:
-            sample["occupancy"] = occupancy_targets(scene, t, cfg, cache)
+            sample["occupancy"] = occupancy_targets(scene, kf, cfg, cache)
         if "semantic" in labels:
-            sample["semantic"] = semantic_targets(scene, t, cfg).astype(np.int8)
+            sample["semantic"] = semantic_targets(scene, kf, cfg).astype(np.int8)
         if "moving" in labels:
-            sample["moving"] = moving_masks(scene, t, cfg)
+            sample["moving"] = moving_masks(scene, kf, cfg)
         if "boxes" in labels:
-            boxes = vehicle_boxes(scene, t, cfg)[:MAX_BOXES]
+            boxes = vehicle_boxes(scene, kf, cfg)[:MAX_BOXES]
             sample["boxes"] = np.concatenate([boxes, np.full((MAX_BOXES - len(boxes), 9), np.nan)]).astype(np.float32)
         for k, v in sample.items():
             out.setdefault(k, []).append(v)
@@ -753,9 +725,8 @@ def build_dataset(cfg: Config, seeds, labels=LABELS, workers: int = 0) -> dict:
     if workers > 1 and len(seeds) > 1:
         import multiprocessing
 
-        with multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork").Pool(
-            min(workers, len(seeds))
-        ) as pool:
+        context = multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork")
+        with context.Pool(min(workers, len(seeds))) as pool:
             parts = pool.starmap(scene_samples, [(cfg, s, labels) for s in seeds])
     else:
         parts = [scene_samples(cfg, s, labels) for s in seeds]
@@ -772,8 +743,9 @@ def subset(data: dict, fraction: float) -> dict:
 
 def write_atomic(path: str, write):
     """Write a file whole or not at all: write(tmp_path), then rename over `path`."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=os.path.splitext(path)[1])
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=os.path.splitext(path)[1])
     os.close(fd)
     try:
         write(tmp)
@@ -784,65 +756,31 @@ def write_atomic(path: str, write):
             os.remove(tmp)
 
 
-# data_tiny/: a few sequences saved with every array, for the notebooks and
-# tests. The test suite regenerates it and compares, so it cannot drift.
+def write_json(path: str, obj):
+    write_atomic(path, lambda p: open(p, "w").write(json.dumps(obj, indent=1)))
+
+
+# data_tiny/: a few sequences saved with every array (its README.md lists them),
+# for the notebooks and tests. The suite regenerates it and compares.
 TINY_SEEDS = (7, 8)
-DATA_FIELDS = (
-    "pc_range",
-    "voxel_size",
-    "keyframe_dt",
-    "sweeps_between",
-    "fused_keyframes",
-    "future_frames",
-    "keyframes_per_scene",
-    "image_size",
-    "camera_fov",
-    "back_camera_fov",
-    "lidar_beams",
-    "lidar_elevation",
-    "lidar_azimuths",
-    "lidar_range",
-    "moving_cars_per_lane",
-)  # the Config fields the data depend on
-TINY_README = """# data_tiny
-
-Written by `python uniworld.py --make-data data_tiny` (the default Config);
-`uniworld.load_data_tiny()` reads it back. One file, `scenes.npz`, holds
-{n} samples (keyframes) of the scenes with seeds {seeds}:
-
-| array | shape | meaning |
-|---|---|---|
-| images | (S, 6, 3, H, W) uint8 | the six camera images |
-| depth | (S, 6, H, W) float16 | depth along each camera's z axis, m (inf = sky) |
-| intrinsics, cam2ego | (S, 6, 3, 3), (S, 6, 4, 4) | the camera rig |
-| ego2world | (S, 4, 4) | the ego pose |
-| lidar, lidar_labels | (P, 3), (P,) | one LiDAR sweep per sample, ego frame, class ids; |
-| lidar_count | (S,) | sample i owns points sum(count[:i]) .. sum(count[:i+1]) |
-| occupancy | (S, T, D, H, W) bool | fused-LiDAR occupancy now and at F future keyframes |
-| semantic | (S, D, H, W) int8 | class ids (CLASSES in uniworld.py) |
-| moving | (S, T, D, H, W) bool | the voxels where moving-object IoU is counted |
-| boxes | (S, 32, 9) float32 | vehicles (x, y, z, l, w, h, yaw, vx, vy), NaN rows pad |
-| scene, keyframe | (S,) | the scene seed and keyframe index of each sample |
-| config | str | the Config fields the data depend on (DATA_FIELDS), as JSON |
-"""
+DATA_FIELDS = tuple(  # the Config fields the data depend on: grid, time, sensors and world
+    "pc_range voxel_size keyframe_dt sweeps_between fused_keyframes future_frames keyframes_per_scene image_size "
+    "camera_fov back_camera_fov lidar_beams lidar_elevation lidar_azimuths lidar_range moving_cars_per_lane".split()
+)
 
 
 def make_data_tiny(path: str, cfg: Config | None = None):
-    """Write data_tiny/ (scenes.npz and its README) for the scenes TINY_SEEDS."""
+    """Write data_tiny/scenes.npz for the scenes TINY_SEEDS."""
     cfg = cfg or Config()
     data = build_dataset(cfg, TINY_SEEDS)
-    frames = [render_frame(make_scene(cfg, int(s)), int(t), cfg) for s, t in zip(data["scene"], data["keyframe"])]
-    data.update(
-        depth=np.stack([f["depth"] for f in frames]).astype(np.float16),
-        ego2world=np.stack([f["ego2world"] for f in frames]),
-        lidar=np.concatenate([f["lidar"] for f in frames]),
-        lidar_labels=np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8),
-        lidar_count=np.array([len(f["lidar"]) for f in frames]),
-        config=json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS}),
-    )
+    frames = [render_frame(make_scene(cfg, int(s)), int(kf), cfg) for s, kf in zip(data["scene"], data["keyframe"])]
+    data["depth"] = np.stack([f["depth"] for f in frames]).astype(np.float16)
+    data["ego2world"] = np.stack([f["ego2world"] for f in frames])
+    data["lidar"] = np.concatenate([f["lidar"] for f in frames])
+    data["lidar_labels"] = np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8)
+    data["lidar_count"] = np.array([len(f["lidar"]) for f in frames])
+    data["config"] = json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS})
     write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
-    readme = TINY_README.format(n=len(frames), seeds=", ".join(map(str, TINY_SEEDS)))
-    write_atomic(os.path.join(path, "README.md"), lambda p: open(p, "w").write(readme))
 
 
 def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data_tiny")) -> dict:
@@ -882,47 +820,37 @@ def to_device(data: dict, idx, device, keys=("images", "intrinsics", "cam2ego"))
 # probability (an outer product); the splat sums the lifted features into BEV
 # cells; a 2D CNN encodes the BEV. The occupancy decoder reshapes the BEV
 # channels into height (C = C' * D) and runs 3D convolutions to 1 + F logit
-# volumes. Only `encoder` is kept after pre-training; heads are per task.
+# volumes. After pre-training only the `encoder` is kept; each downstream task
+# puts its own small head on it.
 
 
 def frustum_points(cfg: Config, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
     """Ego-frame 3D point of every feature cell and depth bin.
 
     intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4) -> (..., N, Dd, h, w, 3).
-    Cell (i, j) covers input pixels [s*j, s*j + s - 1] (s = feature_stride),
+    Cell (i, j) covers input pixels [s*j, s*j + s - 1] (s = FEATURE_STRIDE),
     so its centre is at u = s*j + (s - 1) / 2 (likewise v); bin k sits at its
     centre depth d_k = min + (k + 1/2) * step along the camera z axis. (The
     encoder's padded 3x3 stride-2 convolutions centre cell j's receptive field
     on pixel s*j, 1.5 pixels up and left of this; the features are learned,
     and LSS implementations differ on where a cell sits too.)
     """
-    s, (h, w) = cfg.feature_stride, cfg.feature_size
-    d0, _, ds = cfg.depth_bins
+    if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape[-2:] != (4, 4) or intrinsics.shape[:-2] != cam2ego.shape[:-2]:
+        raise ValueError(
+            f"frustum_points expects intrinsics (..., N, 3, 3) and cam2ego (..., N, 4, 4) with the same "
+            f"leading shape; got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
+        )
+    s, (h, w) = FEATURE_STRIDE, cfg.feature_size
     like = dict(device=intrinsics.device, dtype=intrinsics.dtype)
-    depth = d0 + (torch.arange(cfg.num_depth_bins, **like) + 0.5) * ds  # (Dd,)
+    depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins, **like) + 0.5) * cfg.depth_bins[2]  # (Dd,)
     v = s * torch.arange(h, **like) + (s - 1) / 2
     u = s * torch.arange(w, **like) + (s - 1) / 2
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)  # (h, w, 3) homogeneous pixel centres
     rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(intrinsics), pix)  # (..., N, h, w, 3), z = 1
     pts = rays[..., None, :, :, :] * depth[:, None, None, None]  # (..., N, Dd, h, w, 3) camera frame
-    R, t = cam2ego[..., :3, :3], cam2ego[..., :3, 3]
-    return torch.einsum("...ij,...dhwj->...dhwi", R, pts) + t[..., None, None, None, :]
-
-
-def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Tensor:
-    """Sum features (B, P, C) lying at ego points (B, P, 3) into BEV cells.
-
-    Floor indexing on x and y; points outside the grid on any axis (z too) are
-    dropped. Returns (B, C, H, W). One index_add_ over flattened cell ids: exact
-    and simpler than the cumsum trick of the original LSS code.
-    """
-    B, P, C = features.shape
-    _, H, W = cfg.grid_shape
-    cell, inside = bev_cells(points, cfg)
-    cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
-    bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))
-    return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
+    rotated = torch.einsum("...ij,...dhwj->...dhwi", cam2ego[..., :3, :3], pts)  # (..., N, Dd, h, w, 3)
+    return rotated + cam2ego[..., None, None, None, :3, 3]  # ego frame
 
 
 def bev_cells(points: torch.Tensor, cfg: Config):
@@ -937,6 +865,37 @@ def bev_cells(points: torch.Tensor, cfg: Config):
     return (batch * H + idx[..., 1]) * W + idx[..., 0], inside
 
 
+def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """Sum features (B, P, C) lying at ego points (B, P, 3) into BEV cells.
+
+    Floor indexing on x and y; points outside the grid on any axis (z too) are
+    dropped. Returns (B, C, H, W). One index_add_ over flattened cell ids: exact
+    and simpler than the cumsum trick of the original LSS code.
+    """
+    if features.dim() != 3 or points.shape != (*features.shape[:2], 3):
+        raise ValueError(
+            f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; got features "
+            f"{tuple(features.shape)} and points {tuple(points.shape)}"
+        )
+    B, P, C = features.shape
+    _, H, W = cfg.grid_shape
+    cell, inside = bev_cells(points, cfg)
+    cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
+    bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))  # (B*H*W+1, C)
+    return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
+
+
+def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config) -> torch.Tensor:
+    """The LSS view transform: depth logits (B, N, Dd, h, w) and context features (B, N, C, h, w) of every
+    camera -> BEV features (B, C, H, W). Each feature goes to every depth bin along its cell's ray, weighted by
+    the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
+    B, C = context.shape[0], context.shape[2]
+    lifted = depth_logits.softmax(2)[:, :, :, None] * context[:, :, None]  # (B, N, Dd, C, h, w)
+    lifted = lifted.permute(0, 1, 2, 4, 5, 3)  # (B, N, Dd, h, w, C)
+    points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
+    return splat(lifted.reshape(B, -1, C), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
+
+
 def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2):
     conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, 3, stride, dilation, dilation, bias=False)
     return nn.Sequential(conv, (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out), nn.ReLU(inplace=True))
@@ -944,55 +903,51 @@ def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2):
 
 class ImageEncoder(nn.Module):
     """Shared by all cameras: (B*N, 3, Hi, Wi) -> depth logits (B*N, Dd, h, w)
-    and context (B*N, C, h, w). Dilations give a receptive field of ~63 pixels,
-    enough to see where an object meets the ground (which tells its depth)."""
+    and context (B*N, C, h, w). Two stride-2 convolutions make the feature
+    stride 4; dilations give a receptive field of ~63 pixels, enough to see
+    where an object meets the ground (which tells its depth)."""
 
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.image_channels
-        assert cfg.feature_stride == 4, "the encoder's two stride-2 convolutions make feature_stride 4"
-        self.trunk = nn.Sequential(
-            conv_bn(3, c // 2, 2),
-            conv_bn(c // 2, c, 2),
-            conv_bn(c, c),
-            conv_bn(c, c, dilation=2),
-            conv_bn(c, c, dilation=4),
-        )
+        trunk = [conv_bn(3, c // 2, 2), conv_bn(c // 2, c, 2), conv_bn(c, c), conv_bn(c, c, dilation=2)]
+        self.trunk = nn.Sequential(*trunk, conv_bn(c, c, dilation=4))
         self.head = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1)
         self.num_bins = cfg.num_depth_bins
 
     def forward(self, x):
-        out = self.head(self.trunk(x))
-        return out[:, : self.num_bins], out[:, self.num_bins :]
+        out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
+        return out[:, : self.num_bins], out[:, self.num_bins :]  # (B*N, Dd, h, w), (B*N, C, h, w)
 
 
 class BEVEncoder(nn.Module):
-    """A small 2D U-Net on the BEV grid: (B, C, H, W) -> (B, bev_channels, H, W).
+    """A small 2D U-Net on the BEV grid: (B, C + 2, H, W) -> (B, C' * D, H, W).
     Two downsamplings give a receptive field of about +-12 cells: enough to
     move a car's features to where it will be a second or two later. The last
     layer is 1x1, as a 3x3 at full resolution would cost half the step."""
 
     def __init__(self, cfg: Config):
         super().__init__()
-        c = cfg.bev_width
+        c, c_out = cfg.bev_width, cfg.bev_channels
         self.inp = conv_bn(cfg.context_channels + 2, c)  # + the two coordinate channels
-        self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))  # (H/2, W/2)
-        self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))  # (H/4, W/4)
+        self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
+        self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.up1 = conv_bn(2 * c, c)
-        c_out = cfg.bev_channels
         self.up0 = nn.Sequential(nn.Conv2d(2 * c, c_out, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
     def forward(self, x):
         x0 = self.inp(x)  # (B, c, H, W)
         x1 = self.down1(x0)  # (B, c, H/2, W/2)
         x2 = self.down2(x1)  # (B, c, H/4, W/4)
-        x1 = self.up1(torch.cat([x1, F.interpolate(x2, size=x1.shape[-2:], mode="bilinear")], 1))
-        return self.up0(torch.cat([x0, F.interpolate(x1, size=x0.shape[-2:], mode="bilinear")], 1))
+        up = F.interpolate(x2, size=x1.shape[-2:], mode="bilinear")  # (B, c, H/2, W/2)
+        x1 = self.up1(torch.cat([x1, up], 1))  # (B, c, H/2, W/2)
+        up = F.interpolate(x1, size=x0.shape[-2:], mode="bilinear")  # (B, c, H, W)
+        return self.up0(torch.cat([x0, up], 1))  # (B, C' * D, H, W)
 
 
 class Encoder(nn.Module):
     """Image encoder + LSS view transform + BEV encoder: the part pre-training
-    trains and fine-tuning inherits. (B, N, 3, Hi, Wi) -> (B, bev_channels, H, W)."""
+    trains and fine-tuning inherits. (B, N, 3, Hi, Wi) -> (B, C' * D, H, W)."""
 
     def __init__(self, cfg: Config):
         super().__init__()
@@ -1017,89 +972,60 @@ class Encoder(nn.Module):
                 )
         B = images.shape[0]
         depth_logits, context = self.image_encoder(images.flatten(0, 1))  # (B*N, Dd, h, w), (B*N, C, h, w)
-        depth = depth_logits.softmax(1)
-        lifted = depth[:, :, None] * context[:, None]  # (B*N, Dd, C, h, w): the outer product (lift)
-        lifted = lifted.view(B, N, cfg.num_depth_bins, -1, h, w).permute(0, 1, 2, 4, 5, 3)  # (B, N, Dd, h, w, C)
-        points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
-        bev = splat(lifted.reshape(B, -1, lifted.shape[-1]), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
-        return self.bev_encoder(torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1))  # (B, C + 2, H, W) in
+        bev = lift_splat(depth_logits.view(B, N, -1, h, w), context.view(B, N, -1, h, w), intrinsics, cam2ego, cfg)
+        bev = torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1)  # (B, C + 2, H, W)
+        return self.bev_encoder(bev)  # (B, C' * D, H, W)
 
 
 class OccupancyDecoder(nn.Module):
-    """BEV (B, C, H, W) -> (B, T, D, H, W) logits: reshape the channels into
-    height (C = C' * D, paper Sec. 3.1.1), two 3x3x3 convolutions, then a
+    """BEV (B, C' * D, H, W) -> (B, T, D, H, W) logits: reshape the channels
+    into height (C = C' * D, paper Sec. 3.1.1), two 3x3x3 convolutions, then a
     per-voxel MLP. Used only in pre-training."""
 
-    def __init__(self, cfg: Config, outputs: int):
+    def __init__(self, cfg: Config):
         super().__init__()
-        c, self.D = cfg.decoder_channels, cfg.grid_shape[0]
-        assert cfg.bev_channels == c * self.D, "C = C' * D must hold (Config validates it)"
+        c, self.D, T = cfg.decoder_channels, cfg.grid_shape[0], 1 + cfg.future_frames
         self.convs = nn.Sequential(conv_bn(c, 2 * c, dims=3), conv_bn(2 * c, 2 * c, dims=3))
-        self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, outputs, 1))
+        self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
 
     def forward(self, bev):
         B, C, H, W = bev.shape
         x = bev.view(B, C // self.D, self.D, H, W)  # (B, C', D, H, W)
         # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
-        return self.mlp(self.convs(x.contiguous(memory_format=torch.channels_last_3d))).contiguous()
+        x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
+        return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
+
+
+# The downstream heads: one 3x3 convolution and a 1x1 to the task's channels, on the BEV features.
+# semantic: K * D channels, read as K class logits at each of the D heights (channel-to-height, cheaper
+# than 3D convolutions). detection (CenterPoint in miniature), 11 channels: 0 the centre heatmap logit,
+# 1-2 the centre's offset inside its cell, 3 z, 4-6 log size, 7-8 yaw as (sin, cos), 9-10 velocity.
+TASKS = ("semantic", "detection")
+
+
+def head_channels(task: str, cfg: Config) -> int:
+    return {"semantic": len(CLASSES) * cfg.grid_shape[0], "detection": 11}[task]
 
 
 class UniWorld(nn.Module):
-    """The pre-training model: encoder + occupancy decoder.
-    forward(images (B, N, 3, Hi, Wi), intrinsics (B, N, 3, 3), cam2ego (B, N, 4, 4))
-    -> occupancy logits (B, T, D, H, W), T = 1 + future_frames."""
+    """An encoder with a head: (images (B, N, 3, Hi, Wi), intrinsics (B, N, 3, 3),
+    cam2ego (B, N, 4, 4)) -> head(BEV). task None: the pre-training model, whose
+    head is the occupancy decoder, out (B, T, D, H, W) logits; otherwise a
+    downstream model with that task's head, out (B, head_channels, H, W)."""
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, task: str | None = None):
         super().__init__()
+        if task not in (None, *TASKS):
+            raise ValueError(f"task = {task!r}: choose one of {TASKS} (or None for the pre-training model)")
+        self.cfg, self.task = cfg, task
         self.encoder = Encoder(cfg)
-        self.decoder = OccupancyDecoder(cfg, 1 + cfg.future_frames)
-
-    def forward(self, images, intrinsics, cam2ego):
-        return self.decoder(self.encoder(images, intrinsics, cam2ego))
-
-
-class SemanticHead(nn.Module):
-    """Semantic occupancy from BEV: (B, C, H, W) -> (B, K, D, H, W) class
-    logits, a 2D convolution whose K * D output channels are read as K classes
-    at D heights (channel-to-height, cheaper than 3D convolutions)."""
-
-    def __init__(self, cfg: Config):
-        super().__init__()
-        self.D = cfg.grid_shape[0]
-        self.net = nn.Sequential(
-            conv_bn(cfg.bev_channels, cfg.bev_channels), nn.Conv2d(cfg.bev_channels, len(CLASSES) * self.D, 1)
-        )
-
-    def forward(self, bev):
-        B, _, H, W = bev.shape
-        return self.net(bev).view(B, len(CLASSES), self.D, H, W)
-
-
-DET_CHANNELS = dict(heatmap=1, offset=2, z=1, log_size=3, yaw=2, velocity=2)  # yaw as (sin, cos)
-
-
-class CenterHead(nn.Module):
-    """CenterPoint-style vehicle detection on BEV: (B, C, H, W) -> (B, 11, H, W),
-    the channels of DET_CHANNELS: a centre heatmap logit, the centre's offset
-    inside its cell, z, log size, yaw and velocity."""
-
-    def __init__(self, cfg: Config):
-        super().__init__()
-        self.net = nn.Sequential(
-            conv_bn(cfg.bev_channels, cfg.bev_channels), nn.Conv2d(cfg.bev_channels, sum(DET_CHANNELS.values()), 1)
-        )
-        nn.init.constant_(self.net[-1].bias[:1], -2.2)  # start the heatmap at p ~ 0.1 (CenterNet's prior)
-
-    def forward(self, bev):
-        return self.net(bev)
-
-
-class TaskModel(nn.Module):
-    """An encoder with a task head: (images, intrinsics, cam2ego) -> head output."""
-
-    def __init__(self, encoder: Encoder, head: nn.Module):
-        super().__init__()
-        self.encoder, self.head = encoder, head
+        if task is None:
+            self.head = OccupancyDecoder(cfg)
+        else:
+            c = cfg.bev_channels
+            self.head = nn.Sequential(conv_bn(c, c), nn.Conv2d(c, head_channels(task, cfg), 1))
+        if task == "detection":
+            nn.init.constant_(self.head[-1].bias[:1], -2.2)  # start the heatmap at p ~ 0.1 (CenterNet's prior)
 
     def forward(self, images, intrinsics, cam2ego):
         return self.head(self.encoder(images, intrinsics, cam2ego))
@@ -1121,28 +1047,16 @@ def focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25,
     gives every empty voxel the weight -1: the loss is then maximised, not
     minimised, on the ~80% of voxels that are empty, and is unbounded below. The
     values are swapped from Lin et al.'s alpha = 0.25, gamma = 2, which the
-    authors' code uses, and so does this one.
+    authors' code uses, and so does this one. Config refuses an alpha outside
+    [0, 1]; this function computes the formula for any alpha, which is how
+    `--experiment loss` shows the printed values running away.
     """
-    if not 0.0 <= alpha <= 1.0:
-        raise ValueError(
-            f"focal alpha = {alpha}: must lie in [0, 1], or empty voxels get a negative weight "
-            "(the paper's alpha = 2 is a typo for 0.25, see focal_loss)"
-        )
-    if gamma < 0:
-        raise ValueError(f"focal gamma = {gamma}: must be >= 0 (the paper's gamma = 0.25 is a typo for 2)")
     if logits.shape != targets.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and targets {tuple(targets.shape)} must have the same shape")
-    return focal_terms(logits, targets, alpha, gamma)
-
-
-def focal_terms(logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
-    """Eq. 1 without the checks of focal_loss (the loss experiment uses it to
-    show what the paper's printed alpha = 2, gamma = 0.25 would do)."""
     targets = targets.to(logits.dtype)
     log_pt = -F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
-    pt = log_pt.exp()
     alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
-    return -(alpha_t * (1 - pt) ** gamma * log_pt).mean()
+    return -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt).mean()
 
 
 def class_weights(semantic: np.ndarray) -> torch.Tensor:
@@ -1152,10 +1066,10 @@ def class_weights(semantic: np.ndarray) -> torch.Tensor:
     return torch.tensor((freq.max() / freq) ** 0.5, dtype=torch.float32)
 
 
-def semantic_loss(model, data, idx, device, weights):
-    batch = to_device(data, idx, device, ("images", "intrinsics", "cam2ego", "semantic"))
-    logits = model(batch["images"], batch["intrinsics"], batch["cam2ego"])  # (B, K, D, H, W)
-    return F.cross_entropy(logits, batch["semantic"].long(), weight=weights.to(device))
+def semantic_logits(out: torch.Tensor) -> torch.Tensor:
+    """The semantic head's (B, K * D, H, W) output read as (B, K, D, H, W) class logits."""
+    B, _, H, W = out.shape
+    return out.view(B, len(CLASSES), -1, H, W)
 
 
 # Detection, CenterPoint in miniature: every vehicle is a peak on a BEV heatmap
@@ -1164,28 +1078,18 @@ def semantic_loss(model, data, idx, device, weights):
 
 def detection_targets(boxes: np.ndarray, cfg: Config):
     """Boxes (B, M, 9) NaN-padded -> heatmap (B, H, W), regression targets
-    (B, 10, H, W) in DET_CHANNELS order without the heatmap, and a mask (B, H, W)
-    of the centre cells where the regression is trained."""
-    B = len(boxes)
-    _, H, W = cfg.grid_shape
+    (B, 10, H, W) in the head's channel order without the heatmap, and a mask
+    (B, H, W) of the centre cells where the regression is trained."""
+    B, (_, H, W) = len(boxes), cfg.grid_shape
     heat, reg, mask = np.zeros((B, H, W), np.float32), np.zeros((B, 10, H, W), np.float32), np.zeros((B, H, W), bool)
     yy, xx = np.mgrid[:H, :W]
     for b in range(B):
         for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
             fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
-            ix, iy = int(math.floor(fx)), int(math.floor(fy))
-            gauss = np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / 2.0)  # sigma = 1 cell; exactly 1 at the centre
-            heat[b] = np.maximum(heat[b], gauss)
-            reg[b, :, iy, ix] = [
-                fx - ix,
-                fy - iy,
-                z,
-                *np.log([length, width, height]),
-                math.sin(yaw),
-                math.cos(yaw),
-                vx,
-                vy,
-            ]
+            ix, iy = math.floor(fx), math.floor(fy)
+            heat[b] = np.maximum(heat[b], np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / 2.0))  # sigma = 1 cell
+            size = np.log([length, width, height])
+            reg[b, :, iy, ix] = [fx - ix, fy - iy, z, *size, math.sin(yaw), math.cos(yaw), vx, vy]
             mask[b, iy, ix] = True
     return heat, reg, mask
 
@@ -1201,10 +1105,9 @@ def heatmap_focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor
     return loss / pos.sum().clamp(min=1.0)
 
 
-def detection_loss(model, data, idx, device):
-    batch = to_device(data, idx, device)
-    heat, reg, mask = (torch.tensor(a, device=device) for a in detection_targets(data["boxes"][idx], model.encoder.cfg))
-    out = model(batch["images"], batch["intrinsics"], batch["cam2ego"])  # (B, 11, H, W)
+def detection_loss(out: torch.Tensor, boxes: np.ndarray, cfg: Config) -> torch.Tensor:
+    """Heatmap focal loss plus L1 on the regression at the centre cells; out (B, 11, H, W)."""
+    heat, reg, mask = (torch.tensor(a, device=out.device) for a in detection_targets(boxes, cfg))
     reg_loss = F.l1_loss(out[:, 1:].permute(0, 2, 3, 1)[mask], reg.permute(0, 2, 3, 1)[mask]) if mask.any() else 0.0
     return heatmap_focal_loss(out[:, 0], heat) + reg_loss
 
@@ -1218,14 +1121,13 @@ def detection_loss(model, data, idx, device):
 
 
 def seed_everything(seed: int):
-    """The one place randomness is seeded (weight init, batch order)."""
+    """The one place torch's randomness (weight init) is seeded; data use their own generators."""
     torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
 
 
 def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="train", log_every=25):
-    """AdamW on `loss_fn(model, batch) -> scalar` for `steps` steps of
-    cfg.batch_size samples (shuffled epochs). Returns the loss history."""
+    """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
+    cfg.batch_size samples, in shuffled epochs. Returns the loss history."""
     model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
@@ -1254,57 +1156,50 @@ def pretrain(cfg: Config, data: dict, device="cpu", steps=None, frames=None, los
     as Occ-BEV); `loss(logits, targets)` replaces the focal loss. Returns the
     model and its loss history."""
     seed_everything(cfg.seed)
-    model = UniWorld(cfg)
-    T = 1 + cfg.future_frames if frames is None else frames
-    device = torch.device(device)
-    loss = loss or (lambda x, t: focal_loss(x, t, cfg.focal_alpha, cfg.focal_gamma))
+    model, T, device = UniWorld(cfg), 1 + cfg.future_frames if frames is None else frames, torch.device(device)
+    loss = loss or (lambda x, y: focal_loss(x, y, cfg.focal_alpha, cfg.focal_gamma))
 
     def loss_fn(model, data, idx):
         batch = to_device(data, idx, device, ("images", "intrinsics", "cam2ego", "occupancy"))
-        logits = model(batch["images"], batch["intrinsics"], batch["cam2ego"])
+        logits = model(batch["images"], batch["intrinsics"], batch["cam2ego"])  # (B, T, D, H, W)
         return loss(logits[:, :T], batch["occupancy"][:, :T])
 
-    history = train(
-        model, loss_fn, data, cfg.pretrain_steps if steps is None else steps, cfg, device, "pretrain", log_every
-    )
-    return model, history
+    steps = cfg.pretrain_steps if steps is None else steps
+    return model, train(model, loss_fn, data, steps, cfg, device, "pretrain", log_every)
 
 
 def finetune(cfg: Config, data: dict, task="semantic", encoder_state=None, device="cpu", steps=None, log_every=25):
     """Fine-tune on a downstream task from scratch (encoder_state None) or from
     a pre-trained encoder's state dict. Returns the model and its loss history."""
-    if task not in ("semantic", "detection"):
-        raise ValueError(f"task = {task!r}: choose 'semantic' or 'detection'")
     seed_everything(cfg.seed + 1)
-    encoder = Encoder(cfg)
+    model, device = UniWorld(cfg, task), torch.device(device)
     if encoder_state is not None:
-        load_state(encoder, encoder_state, "encoder")
-    device = torch.device(device)
-    if task == "semantic":
-        model, weights = TaskModel(encoder, SemanticHead(cfg)), class_weights(data["semantic"])
-        loss_fn = lambda m, d, i: semantic_loss(m, d, i, device, weights)  # noqa: E731
-    else:
-        model, loss_fn = TaskModel(encoder, CenterHead(cfg)), lambda m, d, i: detection_loss(m, d, i, device)  # noqa: E731
-    name = f"finetune {task} ({'scratch' if encoder_state is None else 'pretrained'})"
-    history = train(model, loss_fn, data, cfg.finetune_steps if steps is None else steps, cfg, device, name, log_every)
-    return model, history
+        load_state(model.encoder, encoder_state, "encoder")
+    weights = class_weights(data["semantic"]).to(device) if task == "semantic" else None
+
+    def loss_fn(model, data, idx):
+        batch = to_device(data, idx, device)
+        out = model(batch["images"], batch["intrinsics"], batch["cam2ego"])  # (B, head_channels, H, W)
+        if task == "semantic":
+            target = torch.tensor(data["semantic"][idx], device=device).long()  # (B, D, H, W)
+            return F.cross_entropy(semantic_logits(out), target, weight=weights)
+        return detection_loss(out, data["boxes"][idx], cfg)
+
+    name = f"finetune {task} ({'scratch' if encoder_state is None else 'pre-trained'})"
+    steps = cfg.finetune_steps if steps is None else steps
+    return model, train(model, loss_fn, data, steps, cfg, device, name, log_every)
 
 
 def load_state(module: nn.Module, state: dict, what: str):
     """load_state_dict that names every missing, unexpected or mis-shaped key."""
     own = module.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = [
-        f"{k}: {tuple(state[k].shape)} in the file, {tuple(own[k].shape)} here"
-        for k in own
-        if k in state and state[k].shape != own[k].shape
-    ]
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+    mismatched = [k for k in own if k in state and state[k].shape != own[k].shape]
+    shapes = [f"{k}: {tuple(state[k].shape)} in the file, {tuple(own[k].shape)} here" for k in mismatched]
     if missing or unexpected or shapes:
         raise ValueError(
-            f"the {what} checkpoint does not fit this config: missing {missing[:5]}, "
-            f"unexpected {unexpected[:5]}, shape mismatches {shapes[:5]} "
-            "(was it saved with another Config?)"
+            f"the {what} checkpoint does not fit this config: missing {missing[:5]}, unexpected "
+            f"{unexpected[:5]}, shape mismatches {shapes[:5]} (was it saved with another Config?)"
         )
     module.load_state_dict(state)
 
@@ -1314,9 +1209,19 @@ def save_checkpoint(model: nn.Module, cfg: Config, path: str):
 
 
 def load_checkpoint(path: str, cfg: Config) -> UniWorld:
-    """A pre-trained UniWorld from `path`; raises if it does not fit `cfg`."""
+    """A pre-trained UniWorld from a file written by save_checkpoint; raises
+    if it is not such a file or does not fit `cfg`."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path} is not a file torch.load can read ({type(e).__name__}: {e})") from None
+    if not isinstance(ckpt, dict) or not {"config", "state"} <= set(ckpt):
+        what = f"a dict with the keys {sorted(map(str, ckpt))[:5]}" if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(
+            f"{path} is not a checkpoint written by save_checkpoint (a dict with 'config' and 'state'): it holds {what}"
+        )
     model = UniWorld(cfg)
-    load_state(model, torch.load(path, map_location="cpu", weights_only=True)["state"], f"pre-training ({path})")
+    load_state(model, ckpt["state"], f"pre-training ({path})")
     return model
 
 
@@ -1343,19 +1248,16 @@ def iou(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) ->
     """TP / (TP + FP + FN) summed over all samples (optionally only inside mask)."""
     if mask is not None:
         pred, target = pred & mask, target & mask
-    tp = np.sum(pred & target)
     union = np.sum(pred | target)
-    return float(tp / union) if union else float("nan")
+    return float(np.sum(pred & target) / union) if union else float("nan")
 
 
 def occupancy_metrics(pred: np.ndarray, data: dict) -> dict:
-    """IoU and moving-object IoU per horizon, pred/targets (S, T, D, H, W)."""
+    """IoU and moving-object IoU per horizon of pred (S, T, D, H, W) against data's targets."""
     occ, mov = data["occupancy"], data["moving"]
     T = occ.shape[1]
-    return dict(
-        iou=[iou(pred[:, k], occ[:, k]) for k in range(T)],
-        iou_moving=[iou(pred[:, k], occ[:, k], mov[:, k]) for k in range(T)],
-    )
+    iou_moving = [iou(pred[:, k], occ[:, k], mov[:, k]) for k in range(T)]
+    return dict(iou=[iou(pred[:, k], occ[:, k]) for k in range(T)], iou_moving=iou_moving)
 
 
 def semantic_metrics(pred: np.ndarray, target: np.ndarray) -> dict:
@@ -1380,74 +1282,88 @@ def decode_boxes(out: torch.Tensor, cfg: Config, top_k: int = 30) -> list:
     for b in range(len(out)):
         s, flat = peaks[b].flatten().topk(min(top_k, H * W))
         iy, ix = flat // W, flat % W
-        o = out[b, :, iy, ix]  # (11, k)
+        o = out[b, :, iy, ix]  # (11, k) in the head's channel order
         x = cfg.pc_range[0] + (ix + o[1]) * cfg.voxel_size[0]
         y = cfg.pc_range[1] + (iy + o[2]) * cfg.voxel_size[1]
-        yaw = torch.atan2(o[7], o[8])
-        boxes = torch.stack([x, y, o[3], o[4].exp(), o[5].exp(), o[6].exp(), yaw, o[9], o[10], s], 1)
+        boxes = torch.stack([x, y, o[3], *o[4:7].exp(), torch.atan2(o[7], o[8]), o[9], o[10], s], 1)  # (k, 10)
         results.append(boxes[s > 0].numpy())
     return results
 
 
-DIST_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)  # nuScenes centre-distance thresholds, m
+DIST_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)  # nuScenes centre-distance thresholds, m; the TP errors use 2 m
 
 
 def match_boxes(preds: list, gts: list, threshold: float):
-    """Greedy matching by score, as nuScenes: predictions of all samples in
-    descending score; each takes the nearest (BEV centre distance) unmatched
-    ground-truth box of its sample if that is closer than `threshold`.
-    Returns is-TP flags in score order, scores, and (pred, gt) box pairs."""
-    order = sorted(((p[9], i, j) for i, ps in enumerate(preds) for j, p in enumerate(ps)), key=lambda a: -a[0])
+    """Greedy matching as nuscenes-devkit's `accumulate`: the predictions of all
+    samples in descending (score, position in the list) order, so of two equal
+    scores the later prediction goes first; each takes the nearest (BEV centre
+    distance) unmatched ground-truth box of its sample if it is closer than
+    `threshold`. Returns is-TP flags and scores in that order, and the
+    (prediction, ground truth) box pairs of the TPs."""
+    order = []  # (score, position in the flattened list of predictions, sample, index in the sample)
+    for i, ps in enumerate(preds):
+        for j, p in enumerate(ps):
+            order.append((p[9], len(order), i, j))
     taken = [np.zeros(len(g), bool) for g in gts]
     tp, scores, pairs = [], [], []
-    for score, i, j in order:
+    for score, _, i, j in sorted(order, reverse=True):
         p, g = preds[i][j], gts[i]
         dist = np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])) if len(g) else np.array([np.inf])
         k = int(np.argmin(dist))
-        hit = dist[k] < threshold
-        if hit:
+        if dist[k] < threshold:
             taken[i][k] = True
             pairs.append((p, g[k]))
-        tp.append(hit)
+        tp.append(dist[k] < threshold)
         scores.append(score)
-    return np.array(tp, bool), np.array(scores), pairs
+    return np.array(tp, bool), np.array(scores, float), pairs
 
 
 def average_precision(tp: np.ndarray, num_gt: int, min_recall=0.1, min_precision=0.1) -> float:
     """nuScenes AP: precision interpolated at recalls 0, 0.01, ..., 1 (0 past
     the largest recall), the part above min_recall and min_precision averaged
     and rescaled so that a perfect detector scores 1."""
-    if num_gt == 0 or len(tp) == 0:
+    if num_gt == 0 or not tp.any():
         return 0.0
     ctp, cfp = np.cumsum(tp), np.cumsum(~tp)
-    prec, rec = ctp / (ctp + cfp), ctp / num_gt
-    prec = np.interp(np.linspace(0, 1, 101), rec, prec, right=0)
+    prec = np.interp(np.linspace(0, 1, 101), ctp / num_gt, ctp / (ctp + cfp), right=0)
     prec = np.clip(prec[round(100 * min_recall) + 1 :] - min_precision, 0, None)
     return float(prec.mean() / (1 - min_precision))
 
 
+def tp_errors(tp: np.ndarray, scores: np.ndarray, pairs: list, num_gt: int, min_recall=0.1) -> dict:
+    """nuScenes' TP errors (`accumulate` + `calc_tp`): each error's running mean
+    over the TPs in score order, read off at the 101 recall points through the
+    score reached there, and averaged over the recalls above min_recall up to
+    the largest one reached; 1 where that range is empty."""
+    names = ("mATE", "mASE", "mAOE", "mAVE")
+    if num_gt == 0 or not tp.any():
+        return dict.fromkeys(names, 1.0)
+    p, g = np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])
+    inter = np.prod(np.minimum(p[:, 3:6], g[:, 3:6]), 1)  # the boxes aligned on centre and heading
+    translation = np.hypot(p[:, 0] - g[:, 0], p[:, 1] - g[:, 1])
+    scale = 1 - inter / (np.prod(p[:, 3:6], 1) + np.prod(g[:, 3:6], 1) - inter)
+    orientation = np.abs((p[:, 6] - g[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+    velocity = np.hypot(p[:, 7] - g[:, 7], p[:, 8] - g[:, 8])
+    conf = np.interp(np.linspace(0, 1, 101), np.cumsum(tp) / num_gt, scores, right=0)  # score at each recall
+    first, reached = round(100 * min_recall) + 1, np.nonzero(conf)[0]
+    last = reached[-1] if len(reached) else 0
+    out = {}
+    for name, e in zip(names, (translation, scale, orientation, velocity)):
+        running = np.cumsum(e) / np.arange(1, len(e) + 1)
+        at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
+        out[name] = 1.0 if last < first else float(np.mean(at_recall[first : last + 1]))
+    return out
+
+
 def detection_metrics(preds: list, gts: list) -> dict:
-    """mAP over DIST_THRESHOLDS; translation, scale, orientation and velocity
-    errors of the true positives at 2 m (nuScenes' TP threshold); and an
-    NDS-like score. Differences from nuScenes: one class, no attribute error
-    (so NDS = (5 mAP + sum of the four (1 - min(1, error))) / 9 instead of
-    / 10 with five), and the TP errors are plain means over the TPs (nuScenes
-    averages them over the recall range above 10%)."""
+    """mAP over DIST_THRESHOLDS, the TP errors at 2 m, and NDS, as nuscenes-devkit
+    computes them. The differences that remain: one class (vehicle), and no
+    attribute error, so NDS = (5 mAP + sum of the four (1 - min(1, error))) / 9
+    instead of / 10."""
     gts = [g[~np.isnan(g[:, 0])] for g in gts]
     num_gt = sum(len(g) for g in gts)
     aps = {d: average_precision(match_boxes(preds, gts, d)[0], num_gt) for d in DIST_THRESHOLDS}
-    _, _, pairs = match_boxes(preds, gts, 2.0)
-    err = dict(mATE=1.0, mASE=1.0, mAOE=1.0, mAVE=1.0)  # nuScenes' value when nothing matched
-    if pairs:
-        p, g = np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])
-        inter = np.prod(np.minimum(p[:, 3:6], g[:, 3:6]), 1)  # boxes aligned on centre and heading
-        dyaw = np.abs((p[:, 6] - g[:, 6] + np.pi) % (2 * np.pi) - np.pi)
-        err = dict(
-            mATE=float(np.mean(np.hypot(p[:, 0] - g[:, 0], p[:, 1] - g[:, 1]))),
-            mASE=float(np.mean(1 - inter / (np.prod(p[:, 3:6], 1) + np.prod(g[:, 3:6], 1) - inter))),
-            mAOE=float(np.mean(dyaw)),
-            mAVE=float(np.mean(np.hypot(p[:, 7] - g[:, 7], p[:, 8] - g[:, 8]))),
-        )
+    err = tp_errors(*match_boxes(preds, gts, 2.0), num_gt)
     m_ap = float(np.mean(list(aps.values())))
     nds = (5 * m_ap + sum(1 - min(1.0, e) for e in err.values())) / 9
     return dict(map=m_ap, nds=float(nds), ap={str(d): v for d, v in aps.items()}, **err)
@@ -1464,48 +1380,50 @@ def fit_thresholds(model, data, device, samples=32) -> list:
     ]
 
 
-def evaluate_pretraining(model, train_data, eval_data, device, frames=None) -> dict:
-    """Occupancy IoU per horizon on held-out scenes, over all voxels and over the
-    moving-object band, for the model and for two baselines: the static world
-    (the current target copied forward) and "all occupied". A model trained on
-    `frames` = 1 (3D) knows no future: its current prediction is held still."""
+def evaluate_pretraining(model, train_data, eval_data, device, frames=None):
+    """Occupancy IoU per horizon on held-out scenes, over all voxels and over
+    the moving-object band, of the model and of two baselines: the static world
+    (the current *target* copied forward: ground truth) and all occupied. A
+    model trained on `frames` = 1 (3D) knows no future: its current prediction
+    is held still. Returns {name: metrics}, the probabilities (S, T, D, H, W)
+    and the thresholds."""
     thresholds = fit_thresholds(model, train_data, device)
     prob = torch.sigmoid(predict(model, eval_data, device)).numpy()  # (S, T, D, H, W)
     if frames == 1:
         prob, thresholds = np.repeat(prob[:, :1], prob.shape[1], 1), thresholds[:1] * prob.shape[1]
-    pred = prob > np.array(thresholds)[None, :, None, None, None]
     occ = eval_data["occupancy"]
-    static = occupancy_metrics(np.repeat(occ[:, :1], occ.shape[1], 1), eval_data)
-    full = occupancy_metrics(np.ones_like(occ), eval_data)
-    return dict(
-        threshold=thresholds,
-        **occupancy_metrics(pred, eval_data),
-        static_world_iou=static["iou"],
-        static_world_iou_moving=static["iou_moving"],
-        full_iou=full["iou"],
-        full_iou_moving=full["iou_moving"],
-        prob=prob,
-    )
+    model_pred = prob > np.array(thresholds)[None, :, None, None, None]
+    static, full = np.repeat(occ[:, :1], occ.shape[1], 1), np.ones_like(occ)
+    rows = {"model": model_pred, "static world": static, "all occupied": full}
+    return {name: occupancy_metrics(pred, eval_data) for name, pred in rows.items()}, prob, thresholds
 
 
-def evaluate_finetuned(model, task, eval_data, device) -> dict:
-    out = predict(model, eval_data, device)
-    if task == "semantic":
-        return semantic_metrics(out.argmax(1).numpy(), eval_data["semantic"])
-    return detection_metrics(decode_boxes(out, model.encoder.cfg), list(eval_data["boxes"]))
+def evaluate(model: UniWorld, data: dict, device) -> dict:
+    """The downstream model's metrics on `data`: mIoU (semantic) or mAP, NDS and TP errors (detection)."""
+    out = predict(model, data, device)
+    if model.task == "semantic":
+        return semantic_metrics(semantic_logits(out).argmax(1).numpy(), data["semantic"])
+    return detection_metrics(decode_boxes(out, model.cfg), list(data["boxes"]))
 
 
 # ---- 10. Plots --------------------------------------------------------------
 # Bird's-eye views are drawn with x (forward) up and y (left) to the left, in
-# metres, so a plot reads like the view from above the car.
+# metres, so a plot reads like the view from above the car. Every arm keeps
+# one colour in every figure.
+
+ARM_COLORS = {"scratch": "gray", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue", "static world": "k"}
+
+
+def arm_color(arm: str, i: int):
+    return ARM_COLORS.get(arm, f"C{4 + i % 6}")
 
 
 def show_bev(ax, image: np.ndarray, cfg: Config, title: str = "", **imshow):
-    """Draw a (H, W) or (H, W, 3) grid indexed [y, x] with x up and y to the left."""
+    """Draw a (H, W) or (H, W, 3) grid indexed [y, x] with x up and y to the left; returns the image."""
     x0, y0, _, x1, y1, _ = cfg.pc_range
-    ax.imshow(np.swapaxes(image, 0, 1)[:, ::-1], origin="lower", extent=(y1, y0, x0, x1), **imshow)
+    shown = ax.imshow(np.swapaxes(image, 0, 1)[:, ::-1], origin="lower", extent=(y1, y0, x0, x1), **imshow)
     ax.set(title=title, xlabel="y (m, left)", ylabel="x (m, forward)")
-    return ax
+    return shown
 
 
 def semantic_bev(semantic: np.ndarray) -> np.ndarray:
@@ -1520,23 +1438,21 @@ def draw_boxes(ax, boxes: np.ndarray, color="k"):
     """Footprints of boxes (M, >=7) (x, y, z, l, w, h, yaw, ...) on a show_bev axis, with a heading tick."""
     limits = ax.get_xlim(), ax.get_ylim()
     for x, y, _, length, width, _, yaw in boxes[~np.isnan(boxes[:, 0]), :7]:
-        c, s = math.cos(yaw), math.sin(yaw)
         corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [length / 2, width / 2]
-        pts = corners @ [[c, s], [-s, c]] + [x, y]
+        pts = rotate_yaw(corners, yaw) + [x, y]
         ax.plot(pts[:, 1], pts[:, 0], color=color, lw=1)
-        ax.plot([y, y + s * length / 2], [x, x + c * length / 2], color=color, lw=1)
+        ax.plot([y, y + math.sin(yaw) * length / 2], [x, x + math.cos(yaw) * length / 2], color=color, lw=1)
     ax.set(xlim=limits[0], ylim=limits[1])  # boxes half outside the grid do not stretch the view
 
 
 def plot_cameras(images: np.ndarray, cfg: Config):
-    """The six images (N, 3, H, W) in the nuScenes layout: front row, back row."""
+    """The six images (N, 3, Hi, Wi) in the nuScenes layout: front row, back row."""
     import matplotlib.pyplot as plt
 
     names = camera_rig(cfg)[2]
     fig, axes = plt.subplots(2, 3, figsize=(12, 4.2))
     for ax, name in zip(axes.flat, ("front_left", "front", "front_right", "back_right", "back", "back_left")):
-        img = images[names.index(name)]
-        ax.imshow(np.moveaxis(img, 0, -1))
+        ax.imshow(np.moveaxis(images[names.index(name)], 0, -1))
         ax.set_title(name)
         ax.axis("off")
     fig.tight_layout()
@@ -1545,41 +1461,31 @@ def plot_cameras(images: np.ndarray, cfg: Config):
 
 def plot_occupancy(prob: np.ndarray, target: np.ndarray, cfg: Config, threshold=0.5):
     """Rows: target, prediction, static world (the current target copied);
-    columns: horizons. Each panel is the BEV of voxels above the ground layer."""
+    columns: horizons. Each panel is the BEV of voxels above the ground layer,
+    coloured by how many of them are occupied in each cell."""
     import matplotlib.pyplot as plt
 
-    T = target.shape[0]
-    rows = [
-        ("target", target),
-        ("4D prediction", prob > np.reshape(threshold, (-1, 1, 1, 1))),
-        ("static world", np.repeat(target[:1], T, 0)),
-    ]
-    fig, axes = plt.subplots(3, T, figsize=(3 * T, 9), squeeze=False)
-    z0 = cfg.ground_layer + 1  # the first layer above the ground
+    T, z0 = target.shape[0], cfg.ground_layer + 1  # z0: the first layer above the ground
+    predicted, static = prob > np.reshape(threshold, (-1, 1, 1, 1)), np.repeat(target[:1], T, 0)
+    rows = [("target", target), ("4D prediction", predicted), ("static world", static)]
+    fig, axes = plt.subplots(3, T, figsize=(3 * T + 1, 9), squeeze=False)
     for r, (name, occ) in enumerate(rows):
         for k in range(T):
-            show_bev(
-                axes[r, k],
-                occ[k, z0:].sum(0),
-                cfg,
-                f"{name}, +{k * cfg.keyframe_dt:.1f} s",
-                cmap="viridis",
-                vmin=0,
-                vmax=occ.shape[1] - z0,
-            )
+            title, scale = f"{name}, +{k * cfg.keyframe_dt:.1f} s", dict(cmap="viridis", vmin=0, vmax=occ.shape[1] - z0)
+            shown = show_bev(axes[r, k], occ[k, z0:].sum(0), cfg, title, **scale)
             axes[r, k].label_outer()
-    fig.tight_layout()
+    fig.colorbar(shown, ax=axes, shrink=0.6, label="occupied voxels above the ground, per cell")
     return fig
 
 
 def plot_losses(histories: dict):
-    """Loss curves, one panel per run name."""
+    """Loss curves, one panel per {panel: {run label: history}}."""
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(histories), figsize=(4 * len(histories), 3), squeeze=False)
     for ax, (name, runs) in zip(axes[0], histories.items()):
-        for label, h in runs.items():
-            ax.plot(h, label=label, lw=1)
+        for i, (label, h) in enumerate(runs.items()):
+            ax.plot(h, label=label, lw=1, color=arm_color(label.split(",")[0], i))
         ax.set(title=name, xlabel="step", ylabel="loss", yscale="log")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -1608,156 +1514,56 @@ def save_figure(fig, path):
 
 
 # ---- 11. Demo, experiments, command line ------------------------------------
+# The demo and every experiment run one loop: per seed, pre-train each arm's
+# encoder (or not), fine-tune it on each task at each label fraction, and keep
+# every held-out number in one table, {(task, label fraction, arm): metrics},
+# where task "occupancy" (fraction None) holds the pre-training rows. A claim
+# says that one entry beats another; over several seeds it is decided on the
+# per-seed paired differences d: "holds" if mean(d) > 2 standard errors,
+# "fails" if mean(d) < -2 standard errors, a tie otherwise.
 
-
-def quick(cfg: Config) -> Config:
-    """A tiny budget that runs every step in seconds (the tests, --quick); its numbers mean nothing."""
-    return dataclasses.replace(
-        cfg,
-        pretrain_steps=4,
-        finetune_steps=3,
-        pretrain_scenes=2,
-        labelled_scenes=2,
-        eval_scenes=1,
-        keyframes_per_scene=2,
-    )
-
-
-def fine_tune_and_score(cfg, lab, ev, fraction, task, state, device, log_every=0) -> dict:
-    part = subset(lab, fraction)
-    model, history = finetune(cfg, part, task, state, device, log_every=log_every)
-    scenes = len(set(part["scene"].tolist()))
-    init = "scratch" if state is None else "pretrained"
-    return dict(
-        init=init,
-        label_fraction=fraction,
-        scenes=scenes,
-        **evaluate_finetuned(model, task, ev, device),
-        loss=history,
-        model=model,
-    )
-
-
-def pair(rows, key, fraction):
-    """(scratch, pre-trained) values of `key` at `fraction`."""
-    return tuple(
-        next(r[key] for r in rows if r["label_fraction"] == fraction and r["init"] == i)
-        for i in ("scratch", "pretrained")
-    )
-
-
-def run_demo(cfg: Config, out: str, device="cpu", workers: int = 2) -> dict:
-    """The whole method on the toy, from rendering to results.json and figures in `out`."""
-    start = time.time()
-    print(
-        f"UniWorld demo, seed {cfg.seed}: {cfg.pretrain_scenes} unlabelled, {cfg.labelled_scenes} labelled and "
-        f"{cfg.eval_scenes} held-out scenes, {cfg.keyframes_per_scene} keyframes each"
-    )
-    pre = build_dataset(cfg, scene_seeds(cfg, "pretrain"), ("occupancy",), workers)
-    lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes"), workers)
-    ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
-    print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s")
-    print("1) Label-free pre-training: six images -> occupancy now and at the next keyframes (focal loss)")
-    model, pre_loss = pretrain(cfg, pre, device)
-    save_checkpoint(model, cfg, os.path.join(out, "uniworld_pretrained.pt"))
-    occ = evaluate_pretraining(model, pre, ev, device)
-    prob = occ.pop("prob")
-    print("2) Fine-tuning a fresh encoder (scratch) and the pre-trained one, on few and on all labelled scenes")
-    rows = {"semantic": [], "detection": []}
-    for task, fraction in [("semantic", cfg.label_fraction), ("semantic", 1.0), ("detection", cfg.label_fraction)]:
-        for state in (None, encoder_state(model)):
-            rows[task].append(fine_tune_and_score(cfg, lab, ev, fraction, task, state, device, log_every=25))
-    detector = rows["detection"][-1].pop("model")
-    losses = {"pre-training": {"4D occupancy": pre_loss}}
-    for task, runs in rows.items():
-        losses[task] = {f"{r['init']}, {r['label_fraction']:.0%}": r.pop("loss") for r in runs}
-        [r.pop("model", None) for r in runs]
-
-    f, last = cfg.label_fraction, cfg.future_frames
-    (s0, s1), (d0, d1) = pair(rows["semantic"], "miou", f), pair(rows["detection"], "map", f)
-    m1, m0 = occ["iou_moving"][last], occ["static_world_iou_moving"][last]
-    claims = [
-        (s1 > s0, f"pre-trained beats scratch on semantic occupancy mIoU at {f:.0%} labels ({s1:.3f} vs {s0:.3f})"),
-        (d1 > d0, f"pre-trained beats scratch on detection mAP at {f:.0%} labels ({d1:.3f} vs {d0:.3f})"),
-        (
-            m1 > m0,
-            f"the 4D model beats the static world on moving objects at +{last * cfg.keyframe_dt:.1f} s"
-            f" ({m1:.3f} vs {m0:.3f})",
-        ),
-    ]
-    res = dict(
-        seed=cfg.seed,
-        seconds=0.0,
-        config=dataclasses.asdict(cfg),
-        pretrain=dict(loss=pre_loss, **occ),
-        finetune=rows["semantic"],
-        detection=rows["detection"],
-        claims=[dict(holds=bool(h), claim=text) for h, text in claims],
-    )
-    print_demo(res, cfg)
-
-    i = 0  # figures of the first held-out sample
-    save_figure(plot_cameras(ev["images"][i], cfg), os.path.join(out, "cameras.png"))
-    save_figure(plot_occupancy(prob[i], ev["occupancy"][i], cfg, occ["threshold"]), os.path.join(out, "occupancy.png"))
-    save_figure(plot_losses(losses), os.path.join(out, "losses.png"))
-    detections = decode_boxes(predict(detector, {k: v[i : i + 1] for k, v in ev.items()}, device), cfg)[0]
-    save_figure(plot_detections(ev["semantic"][i], ev["boxes"][i], detections, cfg), os.path.join(out, "bev.png"))
-    res["seconds"] = round(time.time() - start, 1)
-    write_atomic(os.path.join(out, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
-    print(f"\nwrote results.json, four figures and the pre-trained checkpoint to {out}/ in {res['seconds']:.0f}s")
-    return res
-
-
-def print_demo(res: dict, cfg: Config):
-    p = res["pretrain"]
-    heads = "".join(f"{'now' if k == 0 else f'+{k * cfg.keyframe_dt:.1f}s':>8}" for k in range(1 + cfg.future_frames))
-    print(f"\nPre-training, on {cfg.eval_scenes} held-out scenes{heads}")
-    for name, key in [
-        ("occupancy IoU      4D model", "iou"),
-        ("                   static world", "static_world_iou"),
-        ("                   all occupied", "full_iou"),
-        ("moving-object IoU  4D model", "iou_moving"),
-        ("                   static world", "static_world_iou_moving"),
-        ("                   all occupied", "full_iou_moving"),
-    ]:
-        print(f"  {name:<32}" + "".join(f"{v:8.3f}" for v in p[key]))
-    print(f"\nFine-tuning, on {cfg.eval_scenes} held-out scenes   labels     scratch  pre-trained    gain")
-    for task, key, name in [
-        ("finetune", "miou", "semantic occupancy mIoU"),
-        ("detection", "map", "detection mAP"),
-        ("detection", "nds", "detection NDS"),
-    ]:
-        for fraction in dict.fromkeys(r["label_fraction"] for r in res[task]):
-            a, b = pair(res[task], key, fraction)
-            scenes = next(r["scenes"] for r in res[task] if r["label_fraction"] == fraction)
-            print(f"  {name:<26} {fraction:>5.0%} ({scenes} sc.) {a:9.3f} {b:11.3f} {b - a:+9.3f}")
-    print()
-    print_claims(res["claims"])
-
-
-def print_claims(claims: list):
-    for c in claims:
-        print(("  holds:  " if c["holds"] else "  FAILS:  ") + c["claim"])
-
-
-# The paper's experiments in miniature. Each arm is pre-trained (or not) and
-# fine-tuned on both tasks; every number of every seed goes to
-# DIR/NAME/results.json with its mean and std over seeds, a plot to NAME.png.
-EXPERIMENTS = ("label-efficiency", "fusion-frames", "3d-vs-4d", "loss")
-EXPERIMENT_FINETUNE = 3  # experiments fine-tune 3x the demo's steps: at 40 steps scratch cannot use more labels
+METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU")
+LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE", "last step")
+SHOWN = {"occupancy": ("iou", "iou_moving"), "semantic": ("miou",), "detection": ("map", "nds", "mAVE")}
+SHOWN.update({"labels": ("label_density", "label_smear"), "pre-training loss": ("first step", "last step")})
+QUICK = dict(
+    pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1, keyframes_per_scene=2
+)
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
+EXPERIMENT_FINETUNE = 3  # experiments fine-tune 3x the demo's steps: at 40 steps scratch cannot use more labels
+TYPO = "printed alpha = 2, gamma = 0.25"
+SCRATCH, PRE_3D, PRE_4D = ("scratch", (), {}), ("3D pre-training", ("3d",), {}), ("4D pre-training", ("4d",), {})
+BCE = dict(focal_alpha=0.5, focal_gamma=0.0)  # the focal loss at these values is BCE / 2; Adam does not see the 1/2
+EXPERIMENTS = {  # name -> (arms, label fractions or None for cfg.label_fraction); an arm: (name, pre-training
+    # objectives in order, Config overrides for the arm)
+    "demo": ([PRE_4D, SCRATCH], None),
+    "label-efficiency": ([SCRATCH, PRE_3D, PRE_4D], FRACTIONS),
+    "3d-vs-4d": ([SCRATCH, PRE_3D, PRE_4D], None),
+    "fusion-frames": ([SCRATCH] + [(f"{n} keyframes", ("4d",), dict(fused_keyframes=n)) for n in (1, 3, 5)], None),
+    "loss": ([SCRATCH, ("focal loss", ("4d",), {}), ("plain BCE", ("4d",), BCE)], None),
+}
 
 
-def experiment_arms(name: str, cfg: Config) -> list:
-    """(label, pre-training config or None for none, pretrain() keywords) of each arm."""
-    bce = lambda x, t: focal_terms(x, t, 0.5, 0.0)  # = BCE / 2, and Adam's steps do not see the factor
-    arms = {
-        "label-efficiency": [("3D pre-training", cfg, dict(frames=1)), ("4D pre-training", cfg, {})],
-        "fusion-frames": [(f"{n} keyframes", dataclasses.replace(cfg, fused_keyframes=n), {}) for n in (1, 3, 5)],
-        "loss": [("focal loss", cfg, {}), ("plain BCE", cfg, dict(loss=bce))],
-    }
-    arms["3d-vs-4d"] = arms["label-efficiency"]
-    return [("no pre-training", None, {})] + arms[name]
+def experiment_claims(name: str, cfg: Config) -> list:
+    """The paper's claims for an experiment: (text or None, a, b), entry a beats entry b; an entry is
+    (task, fraction, arm, metric, index into a per-horizon metric or None)."""
+    f, last = cfg.label_fraction, cfg.future_frames
+    down = [("semantic", "miou"), ("detection", "map")]
+    beats = lambda a, b, fa=f, fb=f: [(None, (t, fa, a, m, None), (t, fb, b, m, None)) for t, m in down]
+    moving = lambda arm: ("occupancy", None, arm, "iou_moving", last)
+    if name == "demo":
+        return beats("4D pre-training", "scratch") + [(None, moving("4D pre-training"), moving("static world"))]
+    if name == "label-efficiency":
+        every = [claim for x in FRACTIONS for claim in beats("4D pre-training", "scratch", x, x)]
+        return beats("4D pre-training", "scratch", 0.5, 1.0) + every
+    if name == "fusion-frames":
+        return beats("3 keyframes", "1 keyframes") + beats("3 keyframes", "5 keyframes")
+    if name == "3d-vs-4d":
+        detection = ("detection", f, "3D pre-training", "map", None), ("detection", f, "4D pre-training", "map", None)
+        return [(None, moving("4D pre-training"), moving("3D pre-training")), (None, *detection)]
+    typo = ("pre-training loss", None, TYPO)
+    falls = (f"with the {TYPO} the loss keeps falling", (*typo, "first step", None), (*typo, "last step", None))
+    return beats("focal loss", "plain BCE") + [falls]
 
 
 def label_stats(cfg: Config, data: dict, samples=24) -> dict:
@@ -1765,214 +1571,206 @@ def label_stats(cfg: Config, data: dict, samples=24) -> dict:
     smear: occupied voxels per sample near moving cars (the moving-IoU band) where the
     scene is free space at the keyframe."""
     smear = []
-    for seed, t, occ in list(zip(data["scene"], data["keyframe"], data["occupancy"][:, 0]))[:samples]:
-        scene, tsec = make_scene(cfg, int(seed)), t * cfg.keyframe_dt
-        free = label_grid(scene, tsec, ego_pose(scene, tsec), cfg) == EMPTY
-        smear.append(int((occ & moving_masks(scene, int(t), cfg)[0] & free).sum()))
+    for seed, kf, occ in list(zip(data["scene"], data["keyframe"], data["occupancy"][:, 0]))[:samples]:
+        scene, t = make_scene(cfg, int(seed)), kf * cfg.keyframe_dt
+        free = label_grid(scene, t, ego_pose(scene, t), cfg) == EMPTY
+        smear.append(int((occ & moving_masks(scene, int(kf), cfg)[0] & free).sum()))
     return dict(label_density=float(data["occupancy"][:, 0].mean()), label_smear=float(np.mean(smear)))
 
 
-def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", workers: int = 2) -> dict:
-    start, runs, typo_losses = time.time(), [], []
-    fractions = FRACTIONS if name == "label-efficiency" else (cfg.label_fraction,)
-    for s in range(seeds):
-        c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=EXPERIMENT_FINETUNE * cfg.finetune_steps)
-        print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
-        lab = build_dataset(c, scene_seeds(c, "labelled"), ("semantic", "boxes"), workers)
-        ev = build_dataset(c, scene_seeds(c, "eval"), LABELS, workers)
-        run, pools = {}, {}
-        for label, pc, kw in experiment_arms(name, c):
-            arm, state = run.setdefault(label, {}), None
-            if pc is not None:
-                if pc.fused_keyframes not in pools:
-                    pools[pc.fused_keyframes] = build_dataset(pc, scene_seeds(pc, "pretrain"), ("occupancy",), workers)
-                pre = pools[pc.fused_keyframes]
-                model, arm["loss"] = pretrain(pc, pre, device, log_every=0, **kw)
-                occ = evaluate_pretraining(model, pre, ev, device, frames=kw.get("frames"))
-                arm.update(
-                    iou=occ["iou"], iou_moving=occ["iou_moving"], static_world_iou_moving=occ["static_world_iou_moving"]
-                )
-                arm.update(label_stats(pc, pre) if name == "fusion-frames" else {})
-                state = encoder_state(model)
-            for fraction in fractions:
-                for task, keys in (("semantic", ("miou",)), ("detection", ("map", "nds"))):
-                    r = fine_tune_and_score(c, lab, ev, fraction, task, state, device)
-                    for key in keys:
-                        arm.setdefault(f"{task} {key}", {})[str(fraction)] = r[key]
-            print(
-                f"  {label}: "
-                + ", ".join(f"{k} {v[str(fractions[0])]:.3f}" for k, v in arm.items() if isinstance(v, dict)),
-                flush=True,
+def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: int = 0):
+    """One seed of an experiment. Returns its table {(task, fraction, arm): metrics}, the held-out data, and the
+    models of the last arm, for figures."""
+    arms, fractions = EXPERIMENTS[name]
+    start, fractions = time.time(), fractions or (cfg.label_fraction,)
+    lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes"), workers)
+    ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
+    pools = {}  # pre-training data per fusion window
+    for _, objectives, overrides in arms:
+        c = dataclasses.replace(cfg, **overrides)
+        if objectives and c.fused_keyframes not in pools:
+            pools[c.fused_keyframes] = build_dataset(c, scene_seeds(c, "pretrain"), ("occupancy",), workers)
+    print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
+    rows, states, models = {}, {}, {}
+    for arm, objectives, overrides in arms:  # pre-training
+        c = dataclasses.replace(cfg, **overrides)
+        for objective in objectives:
+            pool = pools[c.fused_keyframes]
+            models["occupancy"], loss = pretrain(
+                c, pool, device, frames=1 if objective == "3d" else None, log_every=log_every
             )
-        if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
-            typo = lambda x, t: focal_terms(x, t, 2.0, 0.25)
-            steps = max(c.pretrain_steps // 5, 2)
-            typo_losses.append(pretrain(c, pools[c.fused_keyframes], device, steps, loss=typo, log_every=0)[1])
-        runs.append(run)
-    summary = {
-        label: {k: summarize([r[label][k] for r in runs]) for k in arm if k != "loss"} for label, arm in run.items()
-    }
-    res = dict(
-        experiment=name,
-        seeds=seeds,
-        seconds=round(time.time() - start, 1),
-        config=dataclasses.asdict(cfg),
-        summary=summary,
-        claims=experiment_claims(name, summary, cfg, typo_losses),
-        runs=runs,
-        printed_alpha2_gamma025_loss=typo_losses,
-    )
-    print(f"\n{name}, mean +- std over {seeds} seed(s), held-out scenes:")
-    for label, metrics in summary.items():
-        for metric, values in metrics.items():
-            if metric.startswith("static"):
-                continue
-            cells = "  ".join(f"{k}: {m:.3f}+-{sd:.3f}" if k else f"{m:.3f}+-{sd:.3f}" for k, (m, sd) in values.items())
-            print(f"  {label:<32} {metric:<24} {cells}")
-    print_claims(res["claims"])
-    folder = os.path.join(out, name)
-    save_figure(plot_experiment(res), os.path.join(folder, f"{name}.png"))
-    write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
-    print(f"wrote {folder}/results.json and {name}.png in {res['seconds']:.0f}s")
+            scores, _, thresholds = evaluate_pretraining(
+                models["occupancy"], pool, ev, device, 1 if objective == "3d" else None
+            )
+            rows["occupancy", None, arm] = dict(scores.pop("model"), threshold=thresholds, loss=loss)
+            rows.update({("occupancy", None, baseline): m for baseline, m in scores.items()})
+            if name == "fusion-frames":
+                rows["labels", None, arm] = label_stats(c, pool)
+            states[arm] = encoder_state(models["occupancy"])
+    if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
+        typo = lambda x, y: focal_loss(x, y, 2.0, 0.25)
+        steps = max(cfg.pretrain_steps // 5, 2)
+        loss = pretrain(cfg, pools[cfg.fused_keyframes], device, steps, loss=typo, log_every=0)[1]
+        rows["pre-training loss", None, TYPO] = {"first step": loss[0], "last step": loss[-1], "loss": loss}
+    for arm, _, overrides in arms:  # fine-tuning
+        c = dataclasses.replace(cfg, **overrides)
+        for fraction in fractions:
+            for task in TASKS:
+                part = subset(lab, fraction)
+                models[task], loss = finetune(c, part, task, states.get(arm), device, log_every=log_every)
+                scenes = len(set(part["scene"].tolist()))
+                rows[task, fraction, arm] = dict(evaluate(models[task], ev, device), scenes=scenes, loss=loss)
+    return rows, ev, models
+
+
+def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", workers: int = 2) -> dict:
+    """An experiment (or the demo, one seed) over `seeds` seeds: prints the table and the claims, writes
+    results.json and a figure."""
+    start, runs, demo = time.time(), [], name == "demo"
+    for s in range(seeds):
+        c = dataclasses.replace(cfg, seed=cfg.seed + s)
+        c = c if demo else dataclasses.replace(c, finetune_steps=EXPERIMENT_FINETUNE * cfg.finetune_steps)
+        print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
+        rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
+        runs.append(rows)
+    summary = {}  # {(task, fraction, arm): {metric: (mean, std) over the seeds}}, elementwise for lists
+    for key, metrics in runs[0].items():
+        for metric, v in metrics.items():
+            if isinstance(v, (int, float, list)):
+                values = np.array([rows[key][metric] for rows in runs], float)
+                summary.setdefault(key, {})[metric] = (values.mean(0).tolist(), values.std(0).tolist())
+    claims = judge(experiment_claims(name, cfg), runs, cfg)
+    print_results(summary, seeds, cfg)
+    print_claims(claims)
+    folder = out if demo else os.path.join(out, name)
+    if demo:
+        demo_figures(cfg, runs[0], ev, models, folder, device)
+    else:
+        save_figure(plot_experiment(name, summary, seeds, cfg), os.path.join(folder, f"{name}.png"))
+    res = dict(experiment=name, seeds=seeds, seconds=round(time.time() - start, 1), config=dataclasses.asdict(cfg))
+    res.update(claims=claims, summary=records(summary), runs=[records(rows) for rows in runs])
+    write_json(os.path.join(folder, "results.json"), res)
+    print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
 
 
-def summarize(values: list) -> dict:
-    """Mean and std over seeds: {key: (mean, std)}, key = fraction, horizon index, or '' for a scalar."""
-    if isinstance(values[0], dict):
-        return {k: (float(np.mean([v[k] for v in values])), float(np.std([v[k] for v in values]))) for k in values[0]}
-    if isinstance(values[0], list):
-        return {str(k): (float(np.mean(col)), float(np.std(col))) for k, col in enumerate(zip(*values))}
-    return {"": (float(np.mean(values)), float(np.std(values)))}
+def records(table: dict) -> list:
+    """{(task, fraction, arm): metrics} -> a list of dicts, for JSON."""
+    return [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
 
 
-def experiment_claims(name: str, summary: dict, cfg: Config, typo_losses: list) -> list:
-    """The paper's claim(s) for the experiment, checked on the means."""
-    m = lambda arm, metric, key: summary[arm][metric][str(key)][0]  # noqa: E731
-    f, last, claims = str(cfg.label_fraction), str(cfg.future_frames), []
-    if name == "label-efficiency":
-        for metric in ("detection map", "semantic miou"):
-            full = m("no pre-training", metric, 1.0)
-            match = next((fr for fr in FRACTIONS if m("4D pre-training", metric, fr) >= full), None)
-            used = "none of the fractions" if match is None else f"{match:.1%} of the labels"
-            claims.append(
-                (
-                    match is not None and match <= 0.75,
-                    f"4D pre-training matches scratch's {metric} with all "
-                    f"labels ({full:.3f}) with {used} (paper, detection: 75%)",
-                )
-            )
-            gains = [m("4D pre-training", metric, fr) - m("no pre-training", metric, fr) for fr in FRACTIONS]
-            claims.append(
-                (
-                    min(gains) > 0,
-                    f"4D pre-training beats scratch on {metric} at every label fraction "
-                    f"(gains {', '.join(f'{g:+.3f}' for g in gains)})",
-                )
-            )
-    elif name == "fusion-frames":
-        for metric in ("detection map", "semantic miou"):
-            one, three, five = (m(f"{n} keyframes", metric, f) for n in (1, 3, 5))
-            claims.append((three > one, f"3 fused keyframes beat 1 on {metric} ({three:.3f} vs {one:.3f})"))
-            claims.append((five < three, f"5 fused keyframes are worse than 3 on {metric} ({five:.3f} vs {three:.3f})"))
-    elif name == "3d-vs-4d":
-        a, b = m("4D pre-training", "iou_moving", last), m("3D pre-training", "iou_moving", last)
-        claims.append(
-            (
-                a > b,
-                f"4D beats 3D pre-training on moving objects at +{int(last) * cfg.keyframe_dt:.1f} s "
-                f"({a:.3f} vs {b:.3f})",
-            )
-        )
-        a, b = m("4D pre-training", "detection map", f), m("3D pre-training", "detection map", f)
-        claims.append((a < b, f"4D pre-training is (slightly) worse than 3D at detection mAP ({a:.3f} vs {b:.3f})"))
-    else:
-        a, b = m("focal loss", "semantic miou", f), m("plain BCE", "semantic miou", f)
-        claims.append((a > b, f"focal loss pre-training beats plain BCE downstream (mIoU {a:.3f} vs {b:.3f})"))
-        first, final = np.mean([h[0] for h in typo_losses]), np.mean([h[-1] for h in typo_losses])
-        claims.append(
-            (
-                final < min(0, first),
-                f"with the printed alpha = 2, gamma = 0.25 the loss is unbounded below: "
-                f"{first:.3f} at the first step, {final:.3f} after {len(typo_losses[0])}",
-            )
-        )
-    return [dict(holds=bool(h), claim=text) for h, text in claims]
+def value(rows: dict, entry: tuple) -> float:
+    """rows[(task, fraction, arm)][metric], or its item `index` for a per-horizon metric."""
+    task, fraction, arm, metric, index = entry
+    v = rows[task, fraction, arm][metric]
+    return v if index is None else v[index]
 
 
-def plot_experiment(res: dict):
-    """Downstream mIoU and mAP per arm (against label fraction for label-efficiency), and one panel
-    particular to the experiment."""
+def judge(claims: list, runs: list, cfg: Config) -> list:
+    """Each claim (text or None, a, b): entry a beats entry b, decided on the paired differences over the runs
+    (one table per seed). With one seed there is no verdict, only which one is ahead."""
+    out = []
+    for text, a, b in claims:
+        sign = -1 if a[3] in LOWER_IS_BETTER else 1
+        d = sign * np.array([value(rows, a) - value(rows, b) for rows in runs])
+        se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
+        if se is None:
+            verdict = "ahead" if d.mean() > 0 else "behind"
+        else:
+            verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
+        if text is None:
+            (task, fa, arm_a, metric, index), (_, fb, arm_b, _, _) = a, b
+            what = f"{task} {METRIC_NAMES.get(metric, metric)}"
+            what += f" at +{index * cfg.keyframe_dt:.1f} s" if index else ""
+            if fa == fb:
+                text = f"{arm_a} beats {arm_b} on {what}" + (f" at {fa:.0%} labels" if fa else "")
+            else:
+                text = f"{arm_a} with {fa:.1%} of the labels beats {arm_b} with {fb:.0%} on {what}"
+        means = [float(np.mean([value(rows, x) for rows in runs])) for x in (a, b)]
+        out.append(dict(verdict=verdict, claim=text, a=means[0], b=means[1], diff=float(d.mean()), se=se, seeds=len(d)))
+    return out
+
+
+def print_claims(claims: list):
+    print()
+    for c in claims:
+        noise = f" +- {c['se']:.3f} over {c['seeds']} seeds" if c["se"] is not None else " (one seed: no verdict)"
+        verdict = c["verdict"].upper() if c["verdict"] == "fails" else c["verdict"]
+        print(f"  {verdict:<6} {c['claim']}: {c['a']:.3f} vs {c['b']:.3f}, paired difference {c['diff']:+.3f}{noise}")
+
+
+def print_results(summary: dict, seeds: int, cfg: Config):
+    """One line per entry and metric: the mean (+- std over seeds), per horizon for per-horizon metrics."""
+    horizons = "".join(f"{f'+{k * cfg.keyframe_dt:.1f}s' if k else 'now':>14}" for k in range(1 + cfg.future_frames))
+    print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s){'':>26}{horizons}")
+    for (task, fraction, arm), metrics in summary.items():
+        for metric in [m for m in SHOWN[task] if m in metrics]:
+            mean, std = (np.atleast_1d(x) for x in metrics[metric])
+            cells = "".join(f"{m:>8.3f}" + (f"+-{s:.3f}" if seeds > 1 else " " * 6) for m, s in zip(mean, std))
+            labels = "" if fraction is None else f"{fraction:.0%}"
+            print(f"  {task:<10} {METRIC_NAMES.get(metric, metric):<18} {labels:>5} {arm:<22}{cells}")
+
+
+def demo_figures(cfg: Config, rows: dict, ev: dict, models: dict, folder: str, device):
+    """The demo's checkpoint and figures, of the first held-out sample."""
+    save_checkpoint(models["occupancy"], cfg, os.path.join(folder, "uniworld_pretrained.pt"))
+    first = {k: v[:1] for k, v in ev.items()}
+    prob = torch.sigmoid(predict(models["occupancy"], first, device)).numpy()[0]
+    thresholds = rows["occupancy", None, "4D pre-training"]["threshold"]
+    save_figure(plot_cameras(ev["images"][0], cfg), os.path.join(folder, "cameras.png"))
+    save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, thresholds), os.path.join(folder, "occupancy.png"))
+    losses = {"pre-training": {"4D pre-training": rows["occupancy", None, "4D pre-training"]["loss"]}}
+    losses.update({task: {f"{a}, {f:.0%}": r["loss"] for (t, f, a), r in rows.items() if t == task} for task in TASKS})
+    save_figure(plot_losses(losses), os.path.join(folder, "losses.png"))
+    detections = decode_boxes(predict(models["detection"], first, device), cfg)[0]
+    save_figure(plot_detections(ev["semantic"][0], ev["boxes"][0], detections, cfg), os.path.join(folder, "bev.png"))
+
+
+def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
+    """Downstream mIoU and mAP per arm (against the label fraction when there are several), the pre-training
+    IoU per horizon, and the experiment's own panel: label smear, or the printed typo's loss."""
     import matplotlib.pyplot as plt
 
-    name, summary = res["experiment"], res["summary"]
-    fig, axes = plt.subplots(1, 4 if name == "loss" else 3, figsize=(18 if name == "loss" else 14, 3.8))
-    for ax, metric in zip(axes, ("semantic miou", "detection map")):
-        for i, (label, metrics) in enumerate(summary.items()):
-            keys, (mean, std) = list(metrics[metric]), zip(*metrics[metric].values())
-            if name == "label-efficiency":
-                ax.errorbar([float(k) for k in keys], mean, std, label=label, marker="o", capsize=3, color=f"C{i}")
-                ax.set_xscale("log")
+    panels = [("semantic", "miou"), ("detection", "map"), ("occupancy", "iou" if name == "loss" else "iou_moving")]
+    panels += {"fusion-frames": [("labels", "label_smear")], "loss": [("pre-training loss", "loss")]}.get(name, [])
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.8))
+    arms = list(dict.fromkeys(key[2] for key in summary))
+    for ax, (task, metric) in zip(axes, panels):
+        keys = [k for k in summary if k[0] == task and metric in summary[k]]
+        fractions = sorted({k[1] for k in keys if k[1] is not None})
+        for key in keys:
+            (mean, std), color = summary[key][metric], arm_color(key[2], arms.index(key[2]))
+            if task == "occupancy":  # over the horizons
+                style = dict(ls="--") if key[2] == "static world" else dict(marker="o", capsize=3)
+                ax.errorbar(np.arange(len(mean)) * cfg.keyframe_dt, mean, std, label=key[2], color=color, **style)
+                ax.set(xlabel="horizon (s)", xticks=np.arange(len(mean)) * cfg.keyframe_dt)
+            elif task == "pre-training loss":
+                ax.plot(np.arange(1, len(mean) + 1), mean, "r")
+                ax.axhline(0, color="k", lw=0.5)
+                ax.set(xlabel="step")
+            elif len(fractions) > 1 and key[1] == fractions[0]:  # against the label fraction, one line per arm
+                line = [summary[(task, x, key[2])][metric] for x in fractions]
+                ax.errorbar(fractions, *zip(*line), label=key[2], marker="o", capsize=3, color=color)
+                ax.set(xscale="log", xlabel="labelled scenes used")
+                ax.set_xticks(fractions, [f"{x:.1%}" for x in fractions], minor=False)
                 ax.minorticks_off()
-                ax.set(xticks=FRACTIONS, xticklabels=[f"{x:.1%}" for x in FRACTIONS], xlabel="labels")
-            else:
-                ax.bar(i, mean[0], yerr=std[0], capsize=3, label=label, color=f"C{i}")
+            elif len(fractions) <= 1:
+                ax.bar(arms.index(key[2]), mean, yerr=std, capsize=3, color=color, label=key[2])
                 ax.set_xticks([])
-        ax.set(title=f"{metric} (held-out)")
-        ax.legend(fontsize=7)
-    ax = axes[2]
-    if name == "fusion-frames":  # what fusing more keyframes does to the labels
-        arms = [a for a in summary if "label_smear" in summary[a]]
-        ax.bar(range(len(arms)), [summary[a]["label_smear"][""][0] for a in arms], tick_label=arms)
-        ax.set(title="label voxels in free space near moving cars", ylabel="voxels per sample")
-    else:
-        key = "iou" if name == "loss" else "iou_moving"
-        for i, (label, metrics) in enumerate(summary.items()):
-            if key in metrics:
-                mean, std = zip(*metrics[key].values())
-                ax.errorbar(range(len(mean)), mean, std, label=label, marker="o", capsize=3, color=f"C{i}")
-        static = [m["static_world_iou_moving"] for m in summary.values() if "static_world_iou_moving" in m]
-        if key == "iou_moving" and static:  # the baseline that ignores motion: the current target copied forward
-            static = static[0]
-            ax.plot(range(len(static)), [m for m, _ in static.values()], "k--", label="static world (ground truth)")
-        ax.set(title=f"{'occupancy' if name == 'loss' else 'moving-object'} IoU per horizon", xlabel="keyframes ahead")
-        ax.legend(fontsize=7)
-    if name == "loss":  # the printed alpha = 2, gamma = 0.25: the loss falls below zero and keeps falling
-        typo = np.mean(res["printed_alpha2_gamma025_loss"], 0)
-        axes[3].plot(np.arange(1, len(typo) + 1), typo, "r")
-        axes[3].axhline(0, color="k", lw=0.5)
-        axes[3].set(title="loss with the printed alpha 2, gamma 0.25", xlabel="step", ylabel="loss")
-    fig.suptitle(f"{name}, {res['seeds']} seed(s)")
+        title = {"label_smear": "label voxels in free space near moving cars", "loss": f"pre-training loss, {TYPO}"}
+        ax.set(title=title.get(metric, f"{task} {METRIC_NAMES.get(metric, metric)} (held-out scenes)"), ylabel=metric)
+        if task != "pre-training loss":
+            ax.legend(fontsize=7)
+    fig.suptitle(f"{name}, {seeds} seed(s), mean and std")
     fig.tight_layout()
     return fig
 
 
-def cumsum_splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Tensor:
-    """The original LSS "cumsum trick", kept only to time against `splat`: sort
-    the points by cell, cumulative-sum their features, keep each cell's last
-    sum and subtract the previous cell's."""
-    B, P, C = features.shape
-    _, H, W = cfg.grid_shape
-    cell, keep = bev_cells(points, cfg)
-    ranks, order = cell[keep].sort()
-    x = features[keep][order].cumsum(0)
-    last = torch.ones_like(ranks, dtype=torch.bool)
-    last[:-1] = ranks[1:] != ranks[:-1]
-    x, ranks = x[last], ranks[last]
-    x = torch.cat([x[:1], x[1:] - x[:-1]])
-    return features.new_zeros(B * H * W, C).index_copy_(0, ranks, x).view(B, H, W, C).permute(0, 3, 1, 2)
-
-
-def training_step(model, b, cfg):
-    opt = torch.optim.AdamW(model.parameters(), cfg.lr, fused=True)
-
-    def step():
-        loss = focal_loss(model(b["images"], b["intrinsics"], b["cam2ego"]), b["occupancy"])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-    return step
+def training_step(model, opt, batch):
+    loss = focal_loss(model(batch["images"], batch["intrinsics"], batch["cam2ego"]), batch["occupancy"])
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
 
 
 def run_bench(cfg: Config):
@@ -1987,71 +1785,45 @@ def run_bench(cfg: Config):
             times.append(time.perf_counter() - t0)
         return 1000 * float(np.median(times))
 
-    scene, frames = make_scene(cfg, 0), iter(range(1000))
-    print(
-        f"render one keyframe (6 images {cfg.image_size[0]}x{cfg.image_size[1]} and a LiDAR sweep): "
-        f"{ms(lambda: render_frame(scene, next(frames) % 8, cfg)):.1f} ms (target: <= 100 ms)"
-    )
+    scene, keyframes = make_scene(cfg, 0), iter(range(1000))
+    t_render = ms(lambda: render_frame(scene, next(keyframes) % 8, cfg))
+    print(f"render one keyframe (6 images {cfg.image_size} and a LiDAR sweep): {t_render:.1f} ms (target: <= 100 ms)")
     data = scene_samples(cfg, 1, ("occupancy",))
     for batch_size in (cfg.batch_size, 4):
         b = to_device(data, list(range(batch_size)), "cpu", ("images", "intrinsics", "cam2ego", "occupancy"))
-        step = training_step(UniWorld(cfg), b, cfg)
-        print(
-            f"one pre-training step, batch {batch_size} (forward, backward, AdamW): {ms(step):.1f} ms"
-            + (" (target: <= 100 ms)" if batch_size == 4 else "")
-        )
+        model = UniWorld(cfg)
+        step = functools.partial(training_step, model, torch.optim.AdamW(model.parameters(), cfg.lr, fused=True), b)
+        target = " (target: <= 100 ms)" if batch_size == 4 else ""
+        print(f"one pre-training step, batch {batch_size} (forward, backward, AdamW): {ms(step):.1f} ms{target}")
     points = frustum_points(cfg, b["intrinsics"], b["cam2ego"]).reshape(4, -1, 3)
     feats = torch.randn(*points.shape[:2], cfg.context_channels)
-    t_splat, t_cumsum = ms(lambda: splat(feats, points, cfg)), ms(lambda: cumsum_splat(feats, points, cfg))
-    ref = splat(feats.double(), points.double(), cfg)
-    err = lambda out: float((out.double() - ref).abs().max() / ref.abs().max())  # noqa: E731
-    big = torch.empty(2**25)
-    bandwidth = 2 * big.numel() * 4 / (ms(lambda: big.clone()) / 1000)  # bytes read + written per second
-    moved = (feats.numel() + 4 * cfg.grid_shape[1] * cfg.grid_shape[2] * cfg.context_channels) * 4
-    print(
-        f"splat of 4 x {points.shape[1]} frustum points, C = {cfg.context_channels}: index_add_ {t_splat:.2f} ms, "
-        f"cumsum trick {t_cumsum:.2f} ms ({t_cumsum / t_splat:.1f}x slower); largest error vs float64: "
-        f"index_add_ {err(splat(feats, points, cfg)):.0e}, cumsum {err(cumsum_splat(feats, points, cfg)):.0e}"
-    )
-    print(
-        f"memory-bound estimate of the splat: {moved / 1e6:.1f} MB at the measured copy bandwidth "
-        f"{bandwidth / 1e9:.1f} GB/s = {1000 * moved / bandwidth:.2f} ms; index_add_ takes "
-        f"{t_splat / (1000 * moved / bandwidth):.1f}x that"
-    )
+    t_splat = ms(lambda: splat(feats, points, cfg))
+    print(f"splat of 4 x {points.shape[1]} frustum points, C = {cfg.context_channels}: {t_splat:.2f} ms")
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
-    parser.add_argument(
-        "--demo", action="store_true", help="pre-train, fine-tune, evaluate; write figures and results.json"
-    )
-    parser.add_argument("--experiment", choices=EXPERIMENTS, help="run one of the paper's experiments in miniature")
-    parser.add_argument("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
-    parser.add_argument("--bench", action="store_true", help="time rendering, a training step and the splat")
-    parser.add_argument("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds of an experiment: seed, seed + 1, ... (default 3)")
-    parser.add_argument("--device", default="cpu", help="torch device: cpu (default) or cuda")
-    parser.add_argument("--out", help="output folder (default runs/demo, runs/experiments)")
-    parser.add_argument("--workers", type=int, default=2, help="processes that render scenes (default 2)")
-    parser.add_argument(
-        "--quick", action="store_true", help="a tiny budget and one seed: every step in seconds, numbers meaningless"
-    )
-    parser.add_argument(
-        "--set",
-        nargs="+",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override Config fields, e.g. --set pretrain_steps=200 image_size=[36,64] (values are JSON)",
-    )
+    add = parser.add_argument
+    add("--demo", action="store_true", help="pre-train, fine-tune, evaluate; write results.json and figures")
+    add("--experiment", choices=[e for e in EXPERIMENTS if e != "demo"], help="one of the paper's experiments")
+    add("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
+    add("--bench", action="store_true", help="time rendering, training steps and the splat")
+    add("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
+    add("--seeds", type=int, default=3, help="seeds of an experiment: seed, seed + 1, ... (default 3)")
+    add("--device", default="cpu", help="torch device: cpu (default) or cuda")
+    add("--out", help="output folder (default runs/demo, runs/experiments)")
+    add("--workers", type=int, default=2, help="processes that render scenes (default 2)")
+    add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
+    add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
-    cfg = quick(Config(seed=args.seed)) if args.quick else Config(seed=args.seed)
+    cfg = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {}))
     fields = {f.name for f in dataclasses.fields(Config)}
     for item in args.set:
-        name, _, value = item.partition("=")
+        name, _, text = item.partition("=")
         if name not in fields:
             parser.error(f"--set {item}: Config has no field {name!r}; its fields are {', '.join(sorted(fields))}")
         try:
-            cfg = dataclasses.replace(cfg, **{name: type(getattr(cfg, name))(json.loads(value))})
+            cfg = dataclasses.replace(cfg, **{name: type(getattr(cfg, name))(json.loads(text))})
         except (ValueError, TypeError) as e:
             parser.error(f"--set {item}: {e}")
     if args.seeds < 1 or args.workers < 0:
@@ -2059,19 +1831,13 @@ def main(argv=None):
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
     if args.demo:
-        run_demo(cfg, args.out or "runs/demo", args.device, args.workers)
+        run_experiment("demo", cfg, 1, args.out or "runs/demo", args.device, args.workers)
     elif args.experiment:
-        run_experiment(
-            args.experiment,
-            cfg,
-            1 if args.quick else args.seeds,
-            args.out or "runs/experiments",
-            args.device,
-            args.workers,
-        )
+        seeds = 1 if args.quick else args.seeds
+        run_experiment(args.experiment, cfg, seeds, args.out or "runs/experiments", args.device, args.workers)
     elif args.make_data:
         make_data_tiny(args.make_data, cfg)
-        print(f"wrote {args.make_data}/scenes.npz and {args.make_data}/README.md")
+        print(f"wrote {args.make_data}/scenes.npz")
     elif args.bench:
         run_bench(cfg)
     else:
