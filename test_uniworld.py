@@ -309,7 +309,10 @@ def test_occupancy_targets_are_in_the_current_ego_frame():
 
 
 def test_semantic_targets_from_geometry():
-    scene = one_box_scene(center=(5.5, 0.5, 1.0), half=(1.0, 1.0, 1.0), cls=uw.VEHICLE)
+    # a box on a road whose two sides differ: road to l = -6.5 and 9, sidewalks to -9.5 and 13
+    scene = one_box_scene(
+        center=(5.5, 0.5, 1.0), half=(1.0, 1.0, 1.0), cls=uw.VEHICLE, road_edge=(6.5, 9.0), sidewalk_edge=(9.5, 13.0)
+    )
     sem = uw.semantic_targets(scene, 0, CFG)
     centers = uw.voxel_centers(CFG)
     inside = np.all(np.abs(centers - [5.5, 0.5, 1.0]) < 1.0 - 1e-9, -1) | np.all(
@@ -317,8 +320,10 @@ def test_semantic_targets_from_geometry():
     )
     np.testing.assert_array_equal(sem == uw.VEHICLE, inside)
     ground = math.floor(-CFG.pc_range[2] / CFG.voxel_size[2])
-    y = np.abs(centers[ground, ..., 1])  # the road runs along x here, so l = y
-    expected = np.where(y < uw.ROAD_HALF_WIDTH, uw.ROAD, np.where(y < uw.SIDEWALK_EDGE, uw.SIDEWALK, uw.TERRAIN))
+    y = centers[ground, ..., 1]  # the road runs along x here, so l = y
+    expected = np.full(y.shape, uw.TERRAIN)
+    expected[(y > -9.5) & (y < 13.0)] = uw.SIDEWALK
+    expected[(y > -6.5) & (y < 9.0)] = uw.ROAD
     np.testing.assert_array_equal(sem[ground][~inside[ground]], expected[~inside[ground]])
     assert (np.delete(sem, ground, 0)[~np.delete(inside, ground, 0)] == uw.EMPTY).all()
 
@@ -327,9 +332,10 @@ def test_semantic_targets_from_geometry():
 
 
 def batch_of_frames(n=2, cfg=CFG):
-    scene = uw.make_scene(cfg, 0)
-    frames = [uw.render_frame(scene, t, cfg) for t in range(n)]
-    return {k: torch.as_tensor(np.stack([f[k] for f in frames])) for k in ("images", "intrinsics", "cam2ego")}
+    """The model's inputs for the first n keyframes of scene 0, as tensors."""
+    return uw.to_device(
+        uw.scene_samples(dataclasses.replace(cfg, keyframes_per_scene=n), 0, labels=()), slice(n), "cpu"
+    )
 
 
 def test_frustum_points_reproject_to_cell_centres_at_bin_depths():
@@ -438,7 +444,7 @@ def test_focal_loss_is_finite_for_huge_logits_and_rejects_the_papers_typo():
 def test_model_runs_forward_and_backward_on_rendered_frames():
     b = batch_of_frames(2)
     model = uw.UniWorld(CFG)
-    logits = model(b["images"], b["intrinsics"], b["cam2ego"])
+    logits = model(b)
     assert logits.shape == (2, 1 + CFG.future_frames, *CFG.grid_shape)
     target = torch.zeros_like(logits, dtype=torch.bool)
     uw.focal_loss(logits, target).backward()
@@ -449,10 +455,16 @@ def test_model_runs_forward_and_backward_on_rendered_frames():
 def test_model_rejects_wrong_shapes_with_a_clear_message():
     b = batch_of_frames(1)
     model = uw.UniWorld(CFG)
-    with pytest.raises(ValueError, match=r"images: expected shape \(B, 6, 3, 36, 64\), got \(1, 6, 3, 32, 64\)"):
-        model(b["images"][..., :32, :], b["intrinsics"], b["cam2ego"])
+    with pytest.raises(ValueError, match=r"images: expected shape \(B, 2, 6, 3, 36, 64\), got \(1, 2, 6, 3, 32, 64\)"):
+        model(dict(b, images=b["images"][..., :32, :]))
     with pytest.raises(ValueError, match="cam2ego"):
-        model(b["images"], b["intrinsics"], b["cam2ego"][:, :5])
+        model(dict(b, cam2ego=b["cam2ego"][:, :5]))
+    with pytest.raises(ValueError, match=r"past2now: expected shape \(B, 1, 4, 4\)"):
+        model(dict(b, past2now=b["past2now"][:, :, :3]))
+    with pytest.raises(ValueError, match="history_frames = 2 needs 3"):
+        uw.UniWorld(uw.Config(history_frames=2))(b)
+    with pytest.raises(ValueError, match="rigid"):
+        model(dict(b, past2now=b["past2now"] * 2))
 
 
 def test_bad_config_values_raise_with_the_field_name():
@@ -581,8 +593,8 @@ class Fixed(torch.nn.Module):
         super().__init__()
         self.logits, self.task, self.dummy = logits, None, torch.nn.Parameter(torch.zeros(1))
 
-    def forward(self, images, intrinsics, cam2ego):
-        return self.logits[: len(images)]  # predict() asks in batches of 8 at most, here one batch
+    def forward(self, batch):
+        return self.logits[: len(batch["images"])]  # predict() asks in batches of 8 at most, here one batch
 
 
 def test_fit_thresholds_picks_the_best_iou_threshold_and_3d_is_held_still():
@@ -590,9 +602,10 @@ def test_fit_thresholds_picks_the_best_iou_threshold_and_3d_is_held_still():
     occupancy = rng.random((4, 4, 8, 6, 6)) > 0.7
     logits = torch.tensor(np.where(occupancy, 1.0, -1.0) + rng.normal(0, 1.2, occupancy.shape), dtype=torch.float32)
     data = dict(
-        images=np.zeros((4, 6, 3, 36, 64), np.uint8),
+        images=np.zeros((4, 2, 6, 3, 36, 64), np.uint8),
         intrinsics=np.zeros((4, 6, 3, 3), np.float32),
         cam2ego=np.zeros((4, 6, 4, 4), np.float32),
+        past2now=np.zeros((4, 1, 4, 4), np.float32),
         occupancy=occupancy,
         moving=occupancy,
     )
@@ -650,6 +663,150 @@ def test_tp_errors_as_nuscenes_computes_them():
     gts = [np.array([[3.0 * i, 0, 0, 4, 2, 1.5, 0, 0, 0] for i in range(11)])]
     low = uw.detection_metrics([np.array([[0.2, 0, 0, 4, 2, 1.5, 0, 0, 0, 0.7]])], gts)
     assert low["map"] == 0 and all(low[k] == 1.0 for k in ("mATE", "mASE", "mAOE", "mAVE")) and low["nds"] == 0
+
+
+def yaw_pose(yaw, x, y):
+    pose = np.eye(4)
+    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[:2, 3] = x, y
+    return pose
+
+
+def cell_of(p, cfg=CFG):
+    return math.floor((p[1] - cfg.pc_range[1]) / cfg.voxel_size[1]), math.floor(
+        (p[0] - cfg.pc_range[0]) / cfg.voxel_size[0]
+    )
+
+
+def test_warp_bev_puts_a_static_point_seen_before_into_its_cell_now():
+    # exact case: the ego turns by 90 degrees and moves by whole cells, so cell centres land on cell centres
+    past, now = yaw_pose(0.0, 0.0, 0.0), yaw_pose(math.pi / 2, 3.0, -2.0)
+    p_world = np.array([5.5, 2.5, 0.5, 1.0])  # a cell centre in the past ego frame (= world)
+    feature = torch.zeros(1, 1, 2)
+    feature[0, 0] = torch.tensor([1.0, 2.0])
+    bev = uw.splat(feature, torch.tensor(p_world[None, None, :3], dtype=torch.float32), CFG)
+    past2now = torch.tensor(np.linalg.inv(now) @ past, dtype=torch.float32)[None]
+    warped = uw.warp_bev(bev, past2now, CFG)
+    p_now = np.linalg.inv(now) @ p_world  # (2.5 - (-2), -(5.5 - 3)) = (4.5, -2.5): a cell centre again
+    iy, ix = cell_of(p_now)
+    torch.testing.assert_close(warped[0, :, iy, ix], torch.tensor([1.0, 2.0]))
+    assert warped.abs().sum() == pytest.approx(3.0)
+    # real poses of a scene where the ego drives on and turns: the feature lands in the cell of the point now
+    scene = uw.make_scene(CFG, 3)
+    for t in (0.5, 1.0, 1.5):
+        past, now = uw.ego_pose(scene, t - 0.5), uw.ego_pose(scene, t)
+        p_world = now @ [4.3, -6.8, 0.5, 1.0]
+        p_past, p_now = np.linalg.inv(past) @ p_world, np.linalg.inv(now) @ p_world
+        bev = uw.splat(feature[..., :1], torch.tensor(p_past[None, None, :3], dtype=torch.float32), CFG)
+        warped = uw.warp_bev(bev, torch.tensor(np.linalg.inv(now) @ past, dtype=torch.float32)[None], CFG)[0, 0]
+        assert np.unravel_index(int(warped.argmax()), warped.shape) == cell_of(p_now)
+        assert math.atan2(past2now_of(scene, t)[1, 0], past2now_of(scene, t)[0, 0]) != 0  # the ego did turn
+
+
+def past2now_of(scene, t):
+    return np.linalg.inv(uw.ego_pose(scene, t)) @ uw.ego_pose(scene, t - 0.5)
+
+
+def test_warp_bev_of_a_linear_field_is_exact_for_any_turn_and_zero_off_the_grid():
+    # bilinear sampling reproduces a linear field exactly: the warped value at every current cell centre p is the
+    # field at R^T (p - t) in the past frame, wherever that lies at least half a cell inside the past grid
+    _, H, W = CFG.grid_shape
+    xs = CFG.pc_range[0] + (np.arange(W) + 0.5) * CFG.voxel_size[0]
+    ys = CFG.pc_range[1] + (np.arange(H) + 0.5) * CFG.voxel_size[1]
+    field = lambda x, y: 0.3 * x - 0.7 * y + 2.0
+    bev = torch.tensor(field(xs[None, :], ys[:, None]), dtype=torch.float64)[None, None]  # (1, 1, H, W)
+    past2now = yaw_pose(0.4, 2.3, -1.1)
+    warped = uw.warp_bev(bev, torch.tensor(past2now)[None], CFG)[0, 0].numpy()
+    inv = np.linalg.inv(past2now)
+    for iy in range(H):
+        for ix in range(W):
+            qx, qy, _, _ = inv @ [xs[ix], ys[iy], 0.0, 1.0]
+            if xs[0] <= qx <= xs[-1] and ys[0] <= qy <= ys[-1]:
+                assert warped[iy, ix] == pytest.approx(field(qx, qy), abs=1e-9)
+            elif not (CFG.pc_range[0] - 0.5 < qx < CFG.pc_range[3] + 0.5 and -16.5 < qy < 16.5):
+                assert warped[iy, ix] == 0.0  # the past grid does not reach: zeros
+    # identity: nothing moves
+    torch.testing.assert_close(uw.warp_bev(bev, torch.eye(4, dtype=torch.float64)[None], CFG), bev)
+    # a point that the ego has driven past by more than the grid is dropped
+    far = torch.zeros(1, 1, H, W)
+    far[0, 0, 16, 1] = 1.0  # 14.5 m behind the ego
+    assert uw.warp_bev(far, torch.tensor(yaw_pose(0.0, -3.0, 0.0), dtype=torch.float32)[None], CFG).sum() == 0
+
+
+def test_warp_bev_rejects_bad_shapes_and_transforms():
+    bev = torch.zeros(2, 3, 32, 32)
+    with pytest.raises(ValueError, match=r"past2now \(B, 4, 4\); got \(2, 3, 32, 32\) and \(1, 4, 4\)"):
+        uw.warp_bev(bev, torch.eye(4)[None], CFG)
+    sheared = torch.eye(4).repeat(2, 1, 1)
+    sheared[:, 0, 1] = 0.5
+    with pytest.raises(ValueError, match="rigid"):
+        uw.warp_bev(bev, sheared, CFG)
+
+
+def test_samples_carry_the_past_keyframes_and_past2now_from_the_poses():
+    cfg = uw.Config(keyframes_per_scene=2, history_frames=2)
+    data = uw.scene_samples(cfg, 4, labels=())
+    scene = uw.make_scene(cfg, 4)
+    assert data["images"].shape == (2, 3, 6, 3, *cfg.image_size) and data["past2now"].shape == (2, 2, 4, 4)
+    for kf in range(2):
+        for j, past in enumerate((kf - 2, kf - 1)):  # oldest first, then the current keyframe last
+            frame = uw.render_cameras(scene, past, cfg)
+            np.testing.assert_array_equal(data["images"][kf, j], np.round(frame["images"] * 255).astype(np.uint8))
+            # a point of the past ego frame, through the world, into the ego frame of kf
+            p = np.array([3.0, -2.0, 1.0, 1.0])
+            expected = np.linalg.inv(uw.ego_pose(scene, kf * 0.5)) @ (uw.ego_pose(scene, past * 0.5) @ p)
+            np.testing.assert_allclose(data["past2now"][kf, j] @ p, expected, atol=1e-5)
+        current = uw.render_cameras(scene, kf, cfg)["images"]
+        np.testing.assert_array_equal(data["images"][kf, -1], np.round(current * 255).astype(np.uint8))
+
+
+def test_the_blind_model_sees_nothing_and_history_weights_transfer():
+    b = batch_of_frames(2)
+    blind = uw.UniWorld(uw.Config(blind=True)).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(blind(b), blind(dict(b, images=torch.rand_like(b["images"]))))
+    # every weight under encoder. of a pre-trained temporal model loads into a fresh downstream model
+    state = uw.encoder_state(uw.UniWorld(CFG))
+    downstream = uw.UniWorld(CFG, "detection")
+    uw.load_state(downstream.encoder, state, "encoder")
+    assert set(state) == set(downstream.encoder.state_dict())
+
+
+def test_streets_and_traffic_vary_and_a_lane_does_not_give_the_speed():
+    lanes, widths, parking, ego_lanes, within_lane_spread, stopped = set(), [], set(), set(), [], []
+    for seed in range(12):
+        scene = uw.make_scene(CFG, seed)
+        lanes.add(scene.lanes)
+        widths.append(scene.lane_width)
+        parking.update(np.round(np.array(scene.road_edge) - scene.lanes * scene.lane_width, 3))
+        ego_lanes.add(round(-scene.ego_lane / scene.lane_width - 0.5))
+        s, l = uw.world_to_road(scene, scene.box_center[:, :2])
+        speed = np.linalg.norm(scene.box_velocity, axis=1)
+        for lane in range(scene.lanes):
+            for side in (-1, 1):
+                cars = (scene.box_class == uw.VEHICLE) & np.isclose(l, side * (lane + 0.5) * scene.lane_width)
+                within_lane_spread.append(np.ptp(speed[cars]))
+                stopped.append(np.mean(speed[cars] == 0))
+                along = scene.box_velocity[cars] @ [math.cos(scene.road_yaw), math.sin(scene.road_yaw)]
+                assert np.all(along * side <= 1e-9)  # right-hand traffic: l < 0 drives towards +s
+    assert lanes == {1, 2, 3} and min(widths) >= 3.0 and max(widths) <= 3.75 and max(widths) - min(widths) > 0.3
+    assert parking == {0.0, uw.PARKING_WIDTH} and len(ego_lanes) >= 2
+    assert np.median(within_lane_spread) > 5.0  # the cars of one lane drive at very different speeds
+    assert 0.1 < np.mean(stopped) < 0.35  # and about a fifth of them stand still in traffic
+
+
+def test_cars_of_a_lane_never_overlap_nor_the_ego():
+    for seed in range(8):
+        scene = uw.make_scene(CFG, seed)
+        s, l = uw.world_to_road(scene, scene.box_center[:, :2])
+        v = scene.box_velocity @ [math.cos(scene.road_yaw), math.sin(scene.road_yaw)]
+        vehicle = scene.box_class == uw.VEHICLE
+        for t in np.arange(-2.0, 5.5, 0.05):  # from before the first past frame to after the last future keyframe
+            for lane in np.unique(np.round(l[vehicle], 6)):
+                at = np.sort(s[vehicle & np.isclose(l, lane)] + v[vehicle & np.isclose(l, lane)] * t)
+                if np.isclose(lane, scene.ego_lane):
+                    at = np.sort(np.append(at, scene.ego_speed * t))  # the ego is a car of its lane too
+                assert np.all(np.diff(at) >= uw.CAR_SIZE[0]), (seed, t, lane)
 
 
 # ---- labels for evaluation, splits ----------------------------------------------
@@ -828,7 +985,7 @@ def test_a_checkpoint_that_does_not_fit_names_the_mismatch(tmp_path):
     path = str(tmp_path / "model.pt")
     uw.save_checkpoint(uw.UniWorld(small), small, path)
     assert set(uw.load_checkpoint(path, small).state_dict()) == set(uw.UniWorld(small).state_dict())
-    with pytest.raises(ValueError, match=r"image_encoder\.trunk\.0\.0\.weight: \(8, 3, 3, 3\) in the file"):
+    with pytest.raises(ValueError, match=r"mismatch for encoder\.image_encoder\.trunk\.0\.0\.weight: .*\[8, 3, 3, 3\]"):
         uw.load_checkpoint(path, CFG)
     with pytest.raises(ValueError, match="missing"):
         uw.finetune(CFG, {}, encoder_state={"nonsense": torch.zeros(1)})

@@ -50,8 +50,8 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
+import timeit
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,7 +70,6 @@ CLASS_COLORS = np.array(
     [[1, 1, 1], [0.35, 0.35, 0.38], [0.72, 0.7, 0.66], [0.45, 0.62, 0.3], [0.8, 0.45, 0.3]]
     + [[0.1, 0.5, 0.15], [0.15, 0.35, 0.9]]
 )  # one RGB row per class
-MAX_CARS_PER_LANE = 15  # the free slots for moving cars in the ego's lane (see make_scene)
 FEATURE_STRIDE = 4  # image pixels per feature-map cell along each axis: the image encoder's two stride-2 convolutions
 
 
@@ -91,6 +90,7 @@ class Config:
     fused_keyframes: int = 3  # keyframes fused into one occupancy label, centred on it; odd (paper's best: 3)
     future_frames: int = 3  # F: future keyframes predicted; a sample has T = 1 + F occupancy volumes
     keyframes_per_scene: int = 6  # samples taken from one driving sequence
+    history_frames: int = 1  # past keyframes the encoder sees besides the current one (BEVDet4D: 1); 0 = one frame
     # Sensors.
     image_size: tuple = (36, 64)  # (height, width) of every camera image, pixels (16:9 as nuScenes)
     camera_fov: float = 70.0  # horizontal field of view of the five cameras other than the back one, degrees
@@ -99,14 +99,13 @@ class Config:
     lidar_elevation: tuple = (10.0, -30.0)  # (top, bottom) beam elevation, degrees (nuScenes: about +10 .. -30)
     lidar_azimuths: int = 256  # firings per revolution
     lidar_range: float = 40.0  # returns farther than this are dropped, m
-    # World.
-    moving_cars_per_lane: int = 13  # in each of the four lanes, along the whole street (<= MAX_CARS_PER_LANE)
     # Model.
     depth_bins: tuple = (1.0, 25.0, 1.0)  # (min, max, step) along the camera z axis, m; a bin stands for its centre
     image_channels: int = 32  # channels of the image encoder's trunk
     context_channels: int = 24  # C: channels of the lifted image features that are splatted into BEV
     bev_width: int = 64  # channels inside the BEV encoder
     decoder_channels: int = 8  # C': channels per height level once the decoder reshapes BEV into 3D
+    blind: bool = False  # replace every image by zeros: the blind baseline, left with what a layout prior can learn
     # Training.
     batch_size: int = 2  # samples per step (on a CPU, 2 learns more per second than 4)
     lr: float = 3e-3  # peak AdamW learning rate of the one-cycle schedule, for all training
@@ -137,7 +136,7 @@ class Config:
             ("focal_alpha", lambda v: 0 <= v <= 1, "in [0, 1]; the paper's alpha = 2 is a typo for 0.25 (focal_loss)"),
             ("camera_fov back_camera_fov", lambda v: 0 < v < 180, "in (0, 180) degrees"),
             ("label_fraction", lambda v: 0 < v <= 1, "in (0, 1]"),
-            ("moving_cars_per_lane", lambda v: 0 <= v <= MAX_CARS_PER_LANE, f"in [0, {MAX_CARS_PER_LANE}]"),
+            ("history_frames", lambda v: 0 <= v <= 2, "0, 1 or 2 (make_scene keeps the cars apart 2 s back)"),
             ("keyframe_dt lidar_range lr", lambda v: v > 0, "> 0"),
             ("sweeps_between future_frames pretrain_steps finetune_steps", lambda v: v >= 0, ">= 0"),
             ("weight_decay focal_gamma", lambda v: v >= 0, ">= 0"),
@@ -187,20 +186,20 @@ class Config:
 
 # ---- 2. Toy world -----------------------------------------------------------
 # A straight street, laid out in road coordinates (s along the road, l to its
-# left), placed in the world at a random heading. From the centre line out:
-# four driving lanes (|l| < 7, two each way, right-hand traffic), parking lanes
-# (7 < |l| < 9), sidewalks with trees (9 < |l| < 12), then grass (terrain) with
-# buildings. Every solid is a box with a yaw (buildings, cars, tree trunks) or a
-# sphere (tree crowns); cars move at constant velocity. The ego car drives
-# along its lane with a gentle weave, so its heading changes over time.
+# left), placed in the world at a random heading. Each scene draws its own
+# cross-section: 1 to 3 driving lanes per direction (right-hand traffic: l < 0
+# drives towards +s), a parking lane on either side or not, sidewalks with
+# trees, grass, then rows of buildings. Every moving car draws its own speed,
+# whatever its lane, and some stand still in traffic, so how a car will move
+# can only be seen, over time, not read off where it is. Every solid is a box
+# with a yaw (buildings, cars, tree trunks) or a sphere (tree crowns); cars
+# move at constant velocity. The ego car drives in one of its direction's
+# lanes with a gentle weave, so its heading changes over time.
 
-ROAD_HALF_WIDTH, SIDEWALK_EDGE = 9.0, 12.0  # |l| where road and sidewalk end, m
-LANES = (-5.25, -1.75, 1.75, 5.25)  # lane centres; l < 0 drives towards +s
-LANE_SPEEDS = ((3.5, 4.5), (7.5, 8.5))  # m/s ranges of the (outer, inner) lanes: the inner lanes are faster
-EGO_LANE = -1.75  # the ego keeps to the inner right lane, so in its frame a car's lane (and so its
-# direction and rough speed) follows from where the car is: one frame shows how the world will move
-PARKING_L = 8.0  # parking lane centre, m
+PARKING_WIDTH = 2.5  # a parking lane, m
 CAR_SIZE = (4.5, 1.9, 1.6)  # length, width, height, m
+CAR_GAP = 2.0  # the least gap between two cars of one lane at any time the scene is looked at, m
+MAX_SPEED, STOPPED = 10.0, 0.2  # m/s of the fastest car; the share of cars in a driving lane that stand still
 STREET = (-70.0, 130.0)  # s range of a street, m: enough for every keyframe's grid and sensors
 FACADES = np.array([[0.80, 0.55, 0.40], [0.85, 0.80, 0.65], [0.60, 0.60, 0.65], [0.70, 0.35, 0.30], [0.90, 0.90, 0.85]])
 PAINTS = np.array(
@@ -213,7 +212,8 @@ SUN = np.array([0.35, 0.25, 0.90]) / np.linalg.norm([0.35, 0.25, 0.90])
 @dataclass
 class Scene:
     """One driving sequence. Boxes are given at time 0 and move with
-    `box_velocity`; every array is in the world frame."""
+    `box_velocity`; every array is in the world frame. The cross-section
+    (lanes, road and sidewalk edges) is in road coordinates."""
 
     road_origin: np.ndarray  # (2,) world xy of road coordinate s = l = 0
     road_yaw: float  # heading of the +s direction, rad
@@ -229,7 +229,10 @@ class Scene:
     ego_speed: float = 6.0  # m/s along +s
     ego_lane: float = -1.75  # l of the ego's lane centre
     weave: tuple = (0.0, 1.0, 0.0)  # (amplitude m, angular frequency rad/s, phase rad)
-    seed: int = -1
+    lanes: int = 2  # driving lanes per direction
+    lane_width: float = 3.5  # m
+    road_edge: tuple = (9.0, 9.0)  # |l| where the road (driving and parking lanes) ends, on the right and left side
+    sidewalk_edge: tuple = (12.0, 12.0)  # |l| where the sidewalk ends, right and left; grass and buildings beyond
 
 
 def rotate_yaw(v, yaw):
@@ -255,47 +258,75 @@ def make_scene(cfg: Config, seed: int) -> Scene:
     """A random street for `seed` (same seed -> identical scene)."""
     rng = np.random.default_rng(seed)
     start, end = STREET
-    rows, trees = [], []  # rows: s, l, length, width, height, yaw to the road, speed along s, r, g, b, class
+    lanes, width = rng.integers(1, 4), rng.uniform(3.0, 3.75)
+    ego_index, ego_speed = rng.integers(lanes), rng.uniform(3.0, 9.0)
+    # boxes: s, l, length, width, height, yaw to the road, speed along s, r, g, b, class; trees: s, l, crown radius
+    boxes, trees, road_edge, sidewalk_edge = [], [], [], []
+
+    def add(s, l, size, color, cls, yaw=0.0, speed=0.0):
+        boxes.append((s, l, *size, yaw, speed, *color, cls))
+
+    paint = lambda: PAINTS[rng.integers(len(PAINTS))]
+    speed = lambda direction: direction * (0.0 if rng.random() < STOPPED else rng.uniform(0.5, MAX_SPEED))
+    # cars of one lane keep clear of each other from before the first past frame (history and the widest fusion
+    # window) to after the last future keyframe
+    t0, t1 = -4 * cfg.keyframe_dt, (cfg.keyframes_per_scene + cfg.future_frames + 2) * cfg.keyframe_dt
     for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
-        s, setback = start, SIDEWALK_EDGE + rng.uniform(0.5, 2.0)
-        while s < end:  # a row of buildings behind the sidewalk
+        parking = rng.random() < 0.6
+        road_edge.append(lanes * width + parking * PARKING_WIDTH)
+        sidewalk_edge.append(road_edge[-1] + rng.uniform(2.0, 4.0))
+        s = start
+        while s < end:  # a row of buildings behind the sidewalk and some grass
             length, depth, height = rng.uniform(6, 15), rng.uniform(6, 12), rng.uniform(4, 12)
-            color = FACADES[rng.integers(len(FACADES))] * rng.uniform(0.8, 1.1)
-            rows.append((s + length / 2, side * (setback + depth / 2), length, depth, height, 0, 0, *color, BUILDING))
+            setback, color = sidewalk_edge[-1] + rng.uniform(0.5, 4.0), FACADES[rng.integers(5)] * rng.uniform(0.8, 1.1)
+            add(s + length / 2, side * (setback + depth / 2), (length, depth, height), color, BUILDING)
             s += length + rng.uniform(0.5, 5)
         for s in np.arange(start, end, CAR_SIZE[0] + 3.5) + rng.uniform(0, 3):  # parked cars face their traffic
-            if rng.random() < 0.6:
-                yaw = 0 if side < 0 else math.pi
-                rows.append((s, side * PARKING_L, *CAR_SIZE, yaw, 0, *PAINTS[rng.integers(len(PAINTS))], VEHICLE))
+            if parking and rng.random() < 0.6:
+                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, yaw=(side > 0) * math.pi)
         s = start + rng.uniform(0, 10)
         while s < end:  # trees on the sidewalk: a trunk box and a crown sphere
-            trees.append((s, side * rng.uniform(10, 11), rng.uniform(1.0, 1.6)))
-            rows.append((s, trees[-1][1], 0.35, 0.35, 2.4, 0, 0, 0.40, 0.28, 0.18, VEGETATION))
+            l = side * (road_edge[-1] + (sidewalk_edge[-1] - road_edge[-1]) * rng.uniform(0.5, 0.85))
+            trees.append((s, l, rng.uniform(1.0, 1.6)))
+            add(s, l, (0.35, 0.35, 2.4), (0.40, 0.28, 0.18), VEGETATION)
             s += rng.uniform(7, 16)
-    speeds = {lane: (1 if lane < 0 else -1) * rng.uniform(*LANE_SPEEDS[abs(lane) < 3.5]) for lane in LANES}
-    slots = np.arange(start + 10, end - 10, 2 * CAR_SIZE[0] + 2)  # a car's length + a gap
-    for lane, speed in speeds.items():  # moving cars; in the ego's lane they keep clear of it (same speed)
-        for s in rng.choice(slots[(lane != EGO_LANE) | (np.abs(slots) > 12)], cfg.moving_cars_per_lane, replace=False):
-            rows.append((s, lane, *CAR_SIZE, 0 if speed > 0 else math.pi, speed, *PAINTS[rng.integers(6)], VEHICLE))
-    b, t = np.array(rows, float), np.array(trees)
+        for i in range(lanes):  # moving cars: a chain ahead of an anchor car (the ego in its lane) and one behind it
+            direction, l = -side, side * (i + 0.5) * width  # right-hand traffic
+            ego = side < 0 and i == ego_index
+            anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), speed(direction))
+            if not ego:
+                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, anchor[1])
+            for step in (1, -1):
+                s, v = anchor
+                while start < s < end:
+                    v_next = speed(direction)
+                    rear, front = (v, v_next) if step > 0 else (v_next, v)  # the gap s_front - s_rear shrinks by
+                    closing = max((rear - front) * t1, (rear - front) * t0)  # at most this much within [t0, t1]
+                    s, v = s + step * (CAR_SIZE[0] + CAR_GAP + closing + rng.exponential(8.0)), v_next
+                    if start < s < end:
+                        add(s, l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, v)
+    b, t = np.array(boxes, float), np.array(trees)
+    s, l, size, yaw_to_road, speed, color, cls = b[:, 0], b[:, 1], b[:, 2:5], b[:, 5], b[:, 6], b[:, 7:10], b[:, 10]
     yaw, origin = rng.uniform(-math.pi, math.pi), rng.uniform(-100, 100, 2)
-    along, left = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
     return Scene(
         road_origin=origin,
         road_yaw=yaw,
-        box_center=np.column_stack([origin + b[:, :1] * along + b[:, 1:2] * left, b[:, 4] / 2]),
-        box_half=b[:, 2:5] / 2,
-        box_yaw=yaw + b[:, 5],
-        box_velocity=b[:, 6:7] * along,
-        box_color=np.clip(b[:, 7:10], 0, 1),
-        box_class=b[:, 10].astype(int),
-        sphere_center=np.column_stack([origin + t[:, :1] * along + t[:, 1:2] * left, 2.4 + 0.5 * t[:, 2]]),
+        box_center=np.column_stack([origin + rotate_yaw(np.stack([s, l], -1), yaw), size[:, 2] / 2]),
+        box_half=size / 2,
+        box_yaw=yaw + yaw_to_road,
+        box_velocity=rotate_yaw(np.stack([speed, np.zeros_like(speed)], -1), yaw),
+        box_color=np.clip(color, 0, 1),
+        box_class=cls.astype(int),
+        sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]),
         sphere_radius=t[:, 2],
         sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)),
-        ego_speed=speeds[EGO_LANE],
-        ego_lane=EGO_LANE,
+        ego_speed=ego_speed,
+        ego_lane=-(ego_index + 0.5) * width,
         weave=(rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi)),
-        seed=seed,
+        lanes=int(lanes),
+        lane_width=width,
+        road_edge=tuple(road_edge),
+        sidewalk_edge=tuple(sidewalk_edge),
     )
 
 
@@ -323,7 +354,9 @@ def boxes_at(scene: Scene, t: float) -> np.ndarray:
 def ground_class(scene: Scene, xy) -> np.ndarray:
     """Class of the ground (road / sidewalk / terrain) at world xy (..., 2)."""
     _, l = world_to_road(scene, xy)
-    return np.where(np.abs(l) < ROAD_HALF_WIDTH, ROAD, np.where(np.abs(l) < SIDEWALK_EDGE, SIDEWALK, TERRAIN))
+    left = (l > 0).astype(int)  # which side's edges apply
+    road, sidewalk = np.take(scene.road_edge, left), np.take(scene.sidewalk_edge, left)
+    return np.where(np.abs(l) < road, ROAD, np.where(np.abs(l) < sidewalk, SIDEWALK, TERRAIN))
 
 
 # ---- 3. Sensors -------------------------------------------------------------
@@ -443,8 +476,11 @@ def _box_texture(base, cls, n_loc, p_loc, half):
 def _ground_texture(scene, xy, cls):
     s, l = world_to_road(scene, xy)
     col = CLASS_COLORS[cls].copy()
-    dash = (np.abs(np.abs(l) - 3.5) < 0.12) & ((s % 6.0) < 3.0)
-    marks = dash | (np.abs(l) < 0.15) | (np.abs(np.abs(l) - 7.0) < 0.12)
+    k = np.round(np.abs(l) / scene.lane_width)  # the nearest lane boundary: 0 the centre line, `lanes` the edge line
+    on_line = (np.abs(np.abs(l) - k * scene.lane_width) < 0.12) & (
+        (k < scene.lanes) & (s % 6.0 < 3.0) | (k == scene.lanes)
+    )
+    marks = on_line | (np.abs(l) < 0.15)  # dashed between lanes, solid along the centre and the lanes' outer edge
     col[marks & (cls == ROAD)] = [0.92, 0.92, 0.85]
     tiles = (cls == SIDEWALK) & (((s % 1.5) < 0.08) | ((l % 1.5) < 0.08))
     col[tiles] *= 0.8
@@ -612,28 +648,31 @@ def voxel_centers(cfg: Config) -> np.ndarray:
     return lo + (np.stack([ix, iy, iz], -1) + 0.5) * size
 
 
+def box_ids(scene: Scene, t: float, points: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """1 + the index of the box (of those where `keep` (J,) is true) that holds each world point of points
+    (..., 3) at time t; 0 where none does. A box holds its lower faces, not its upper ones."""
+    centers, ids, flat = boxes_at(scene, t), np.zeros(points.shape[:-1], np.int64), points.reshape(-1, 3)
+    middle, reach = flat.mean(0), np.linalg.norm(flat - flat.mean(0), axis=1).max()
+    near = keep & (np.linalg.norm(centers - middle, axis=1) < reach + np.linalg.norm(scene.box_half, axis=1))
+    for j in np.nonzero(near)[0]:  # the boxes that can reach the points
+        loc = rotate_yaw(points - centers[j], -scene.box_yaw[j])  # the points in the box's frame
+        ids[np.all((loc >= -scene.box_half[j]) & (loc < scene.box_half[j]), -1)] = j + 1
+    return ids
+
+
 def label_grid(scene: Scene, t: float, ego2world: np.ndarray, cfg: Config, moving_only: bool = False) -> np.ndarray:
     """Class id (D, H, W) of the solid at every voxel centre, with the objects
     where they are at time t and the grid in the ego frame `ego2world`. The
-    ground layer takes the ground's class (road, sidewalk, terrain); solids
-    override it. `moving_only` keeps only moving boxes."""
+    ground layer takes the ground's class (road, sidewalk, terrain) where no
+    box is; spheres override boxes. `moving_only` keeps only moving boxes."""
     p = voxel_centers(cfg) @ ego2world[:3, :3].T + ego2world[:3, 3]  # (D, H, W, 3) world
-    out = np.zeros(cfg.grid_shape, np.int64)
+    moving, g = np.linalg.norm(scene.box_velocity, axis=1) > 0, cfg.ground_layer
+    ids = box_ids(scene, t, p, moving if moving_only else np.ones_like(moving))
+    out = np.where(ids > 0, scene.box_class[ids - 1], EMPTY)
     if not moving_only:
-        out[cfg.ground_layer] = ground_class(scene, p[cfg.ground_layer, ..., :2])
-    reach = np.linalg.norm(np.array(cfg.pc_range[3:5]) - cfg.pc_range[:2]) / 2  # grid centre to corner
-    grid_center = (ego2world @ [*(np.add(cfg.pc_range[:3], cfg.pc_range[3:]) / 2), 1])[:2]
-    centers = boxes_at(scene, t)
-    keep = np.linalg.norm(centers[:, :2] - grid_center, axis=1) < reach + np.linalg.norm(scene.box_half, axis=1)
-    if moving_only:
-        keep &= np.linalg.norm(scene.box_velocity, axis=1) > 0
-    for j in np.nonzero(keep)[0]:
-        loc = rotate_yaw(p - centers[j], -scene.box_yaw[j])  # voxel centres in the box's frame
-        out[np.all((loc >= -scene.box_half[j]) & (loc < scene.box_half[j]), -1)] = scene.box_class[j]
-    if not moving_only:
+        out[g] = np.where(ids[g] > 0, out[g], ground_class(scene, p[g, ..., :2]))
         for c, r in zip(scene.sphere_center, scene.sphere_radius):
-            if np.linalg.norm(c[:2] - grid_center) < reach + r:
-                out[np.linalg.norm(p - c, axis=-1) < r] = VEGETATION
+            out[np.linalg.norm(p - c, axis=-1) < r] = VEGETATION
     return out
 
 
@@ -676,6 +715,17 @@ def vehicle_boxes(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     return np.concatenate([c[keep], 2 * scene.box_half[keep], yaw[:, None], vel], 1)
 
 
+def vehicle_footprints(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
+    """Motion labels, FIERY's future instance segmentation: (T, H, W) int16,
+    1 + the index of the vehicle whose box covers each BEV cell centre at
+    keyframes kf, ..., kf + F, all in the ego frame of kf; 0 = no vehicle. The
+    ids follow each vehicle over time."""
+    pose = ego_pose(scene, kf * cfg.keyframe_dt)
+    cells = voxel_centers(cfg)[cfg.ground_layer + 1] @ pose[:3, :3].T + pose[:3, 3]  # (H, W, 3) world, 0.5 m up
+    times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
+    return np.stack([box_ids(scene, t, cells, scene.box_class == VEHICLE) for t in times]).astype(np.int16)
+
+
 # ---- 5. Datasets ------------------------------------------------------------
 # A sample is one keyframe: the six images and the rig (what the model sees)
 # and its labels. Scenes are split by seed into three disjoint pools, so no
@@ -683,33 +733,39 @@ def vehicle_boxes(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
 # pool is the largest, as in practice (image-LiDAR pairs are free, 3D labels
 # are not).
 
-LABELS = ("occupancy", "semantic", "moving", "boxes")
+LABELS = ("occupancy", "semantic", "moving", "boxes", "motion")
 MAX_BOXES = 32  # boxes per sample are padded with NaN rows to this many
 
 
 def scene_seeds(cfg: Config, pool: str) -> list:
     """Disjoint scene seeds for the pools 'pretrain', 'labelled' and 'eval'."""
     offset = dict(pretrain=0, labelled=100_000, eval=200_000)[pool]
-    count = dict(pretrain=cfg.pretrain_scenes, labelled=cfg.labelled_scenes, eval=cfg.eval_scenes)[pool]
-    return [cfg.seed * 1_000_000 + offset + i for i in range(count)]
+    return [cfg.seed * 1_000_000 + offset + i for i in range(getattr(cfg, f"{pool}_scenes"))]
 
 
 def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
-    """Every keyframe of the scene `seed`, stacked: images (S, N, 3, Hi, Wi)
-    uint8, intrinsics (S, N, 3, 3), cam2ego (S, N, 4, 4), and the labels asked
-    for: occupancy (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving
-    (S, T, D, H, W) bool, boxes (S, MAX_BOXES, 9) NaN-padded."""
-    scene, cache, out = make_scene(cfg, seed), {}, {}
+    """Every keyframe of the scene `seed`, stacked: images (S, 1 + h, N, 3,
+    Hi, Wi) uint8 of keyframes kf-h .. kf (h = history_frames), past2now (S, h,
+    4, 4) from the ego frame of each past keyframe to that of kf, intrinsics
+    (S, N, 3, 3), cam2ego (S, N, 4, 4), and the labels asked for: occupancy
+    (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving (S, T, D, H, W)
+    bool, boxes (S, MAX_BOXES, 9) NaN-padded, motion (S, T, H, W) int16."""
+    scene, cache, out, h = make_scene(cfg, seed), {}, {}, cfg.history_frames
+    frames = {kf: render_cameras(scene, kf, cfg) for kf in range(-h, cfg.keyframes_per_scene)}  # the past ones too
     for kf in range(cfg.keyframes_per_scene):
-        frame = render_cameras(scene, kf, cfg)
-        sample = dict(images=np.round(frame["images"] * 255).astype(np.uint8), scene=np.int64(seed), keyframe=kf)
-        sample.update(intrinsics=frame["intrinsics"], cam2ego=frame["cam2ego"])
+        images = np.stack([frames[kf - j]["images"] for j in range(h, -1, -1)])  # (1 + h, N, 3, Hi, Wi), oldest first
+        world2now = np.linalg.inv(frames[kf]["ego2world"])
+        past2now = np.array([world2now @ frames[kf - j]["ego2world"] for j in range(h, 0, -1)]).reshape(h, 4, 4)
+        sample = dict(images=np.round(images * 255).astype(np.uint8), past2now=past2now.astype(np.float32))
+        sample.update(intrinsics=frames[kf]["intrinsics"], cam2ego=frames[kf]["cam2ego"], scene=seed, keyframe=kf)
         if "occupancy" in labels:
             sample["occupancy"] = occupancy_targets(scene, kf, cfg, cache)
         if "semantic" in labels:
             sample["semantic"] = semantic_targets(scene, kf, cfg).astype(np.int8)
         if "moving" in labels:
             sample["moving"] = moving_masks(scene, kf, cfg)
+        if "motion" in labels:
+            sample["motion"] = vehicle_footprints(scene, kf, cfg)
         if "boxes" in labels:
             boxes = vehicle_boxes(scene, kf, cfg)[:MAX_BOXES]
             sample["boxes"] = np.concatenate([boxes, np.full((MAX_BOXES - len(boxes), 9), np.nan)]).astype(np.float32)
@@ -742,14 +798,12 @@ def subset(data: dict, fraction: float) -> dict:
 
 
 def write_atomic(path: str, write):
-    """Write a file whole or not at all: write(tmp_path), then rename over `path`."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=os.path.splitext(path)[1])
-    os.close(fd)
+    """Write a file whole or not at all: write(a temporary path beside it), then rename it to `path`."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.partial-{os.getpid()}{ext}"  # same folder: the rename is atomic; same extension: np.savez keeps it
     try:
         write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; results and checkpoints are ordinary files
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -765,7 +819,7 @@ def write_json(path: str, obj):
 TINY_SEEDS = (7, 8)
 DATA_FIELDS = tuple(  # the Config fields the data depend on: grid, time, sensors and world
     "pc_range voxel_size keyframe_dt sweeps_between fused_keyframes future_frames keyframes_per_scene image_size "
-    "camera_fov back_camera_fov lidar_beams lidar_elevation lidar_azimuths lidar_range moving_cars_per_lane".split()
+    "history_frames camera_fov back_camera_fov lidar_beams lidar_elevation lidar_azimuths lidar_range".split()
 )
 
 
@@ -803,7 +857,10 @@ def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__fi
     return data
 
 
-def to_device(data: dict, idx, device, keys=("images", "intrinsics", "cam2ego")):
+INPUTS = ("images", "intrinsics", "cam2ego", "past2now")  # what the model sees of a sample
+
+
+def to_device(data: dict, idx, device, keys=INPUTS):
     """Samples idx of `data` as tensors; images become float in [0, 1]. The
     arrays are copied into torch's own (64-byte aligned) memory: results of
     vectorised kernels must not depend on where NumPy happened to put a batch."""
@@ -885,6 +942,27 @@ def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Te
     return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
 
 
+def warp_bev(bev: torch.Tensor, past2now: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """Align BEV features (B, C, H, W) of a past keyframe, in that keyframe's ego
+    frame, to the current ego frame. past2now (B, 4, 4) maps a point of the past
+    ego frame to the current one, so the value at every current cell centre p
+    is read, bilinearly, at inv(past2now) p = R^T (p - t) on the past grid;
+    zeros where the past grid does not reach. BEV is flat: only the yaw and the
+    x, y translation of past2now are used."""
+    if bev.dim() != 4 or past2now.shape != (len(bev), 4, 4):
+        shapes = f"{tuple(bev.shape)} and {tuple(past2now.shape)}"
+        raise ValueError(f"warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); got {shapes}")
+    eye = torch.eye(4, dtype=past2now.dtype, device=past2now.device)
+    R, t = past2now[:, :3, :3], past2now[:, :3, 3]
+    if (R @ R.mT - eye[:3, :3]).abs().max() > 1e-4 or (past2now[:, 3] - eye[3]).abs().max() > 1e-6:
+        raise ValueError("past2now must be rigid transforms: an orthonormal rotation, a translation, last row 0 0 0 1")
+    x0, y0, _, x1, y1, _ = cfg.pc_range
+    p = torch.tensor(voxel_centers(cfg)[0, :, :, :2], dtype=bev.dtype, device=bev.device)  # (H, W, 2): cell centres
+    q = (p - t[:, None, None, :2].to(bev.dtype)) @ R[:, None, :2, :2].to(bev.dtype)  # (B, H, W, 2): R^T (p - t)
+    grid = torch.stack([(q[..., 0] - x0) / (x1 - x0), (q[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1  # W indexes x, H y
+    return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C, H, W)
+
+
 def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config) -> torch.Tensor:
     """The LSS view transform: depth logits (B, N, Dd, h, w) and context features (B, N, C, h, w) of every
     camera -> BEV features (B, C, H, W). Each feature goes to every depth bin along its cell's ray, weighted by
@@ -921,7 +999,7 @@ class ImageEncoder(nn.Module):
 
 
 class BEVEncoder(nn.Module):
-    """A small 2D U-Net on the BEV grid: (B, C + 2, H, W) -> (B, C' * D, H, W).
+    """A small 2D U-Net on the BEV grid: (B, (1 + h) C + 2, H, W) -> (B, C' * D, H, W).
     Two downsamplings give a receptive field of about +-12 cells: enough to
     move a car's features to where it will be a second or two later. The last
     layer is 1x1, as a 3x3 at full resolution would cost half the step."""
@@ -929,7 +1007,7 @@ class BEVEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         c, c_out = cfg.bev_width, cfg.bev_channels
-        self.inp = conv_bn(cfg.context_channels + 2, c)  # + the two coordinate channels
+        self.inp = conv_bn((1 + cfg.history_frames) * cfg.context_channels + 2, c)  # every keyframe + (x, y)
         self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.up1 = conv_bn(2 * c, c)
@@ -947,7 +1025,12 @@ class BEVEncoder(nn.Module):
 
 class Encoder(nn.Module):
     """Image encoder + LSS view transform + BEV encoder: the part pre-training
-    trains and fine-tuning inherits. (B, N, 3, Hi, Wi) -> (B, C' * D, H, W)."""
+    trains and fine-tuning inherits. images (B, 1 + h, N, 3, Hi, Wi) of
+    keyframes t-h .. t, intrinsics (B, N, 3, 3), cam2ego (B, N, 4, 4), past2now
+    (B, h, 4, 4) -> BEV features (B, C' * D, H, W). Every keyframe is lifted
+    and splatted on its own; the past BEVs are warped into the current ego
+    frame and concatenated with the current one (BEVDet4D's align-and-concat),
+    so the BEV encoder sees where things were and where they are now."""
 
     def __init__(self, cfg: Config):
         super().__init__()
@@ -955,25 +1038,38 @@ class Encoder(nn.Module):
         self.image_encoder = ImageEncoder(cfg)
         self.bev_encoder = BEVEncoder(cfg)
         # The BEV cells' (x, y) centres, scaled to [-1, 1], as two extra input channels: a fixed positional
-        # encoding (BEVFormer learns one). Convolutions alone cannot tell one lane from another, and here
-        # where a car is says which way and how fast it drives.
+        # encoding (BEVFormer learns one), so that the encoder can tell near from far and ahead from behind.
         _, H, W = cfg.grid_shape
         y, x = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
         self.register_buffer("bev_coords", torch.stack([x, y])[None], persistent=False)  # (1, 2, H, W)
 
-    def forward(self, images, intrinsics, cam2ego):
-        cfg = self.cfg
-        N, (Hi, Wi), (h, w) = 6, cfg.image_size, cfg.feature_size
-        expect = {"images": (N, 3, Hi, Wi), "intrinsics": (N, 3, 3), "cam2ego": (N, 4, 4)}
-        for name, x in zip(expect, (images, intrinsics, cam2ego)):
-            if x.dim() != 1 + len(expect[name]) or tuple(x.shape[1:]) != expect[name] or x.shape[0] != images.shape[0]:
-                raise ValueError(
-                    f"{name}: expected shape (B, {', '.join(map(str, expect[name]))}), got {tuple(x.shape)}"
-                )
-        B = images.shape[0]
+    def frame_bev(self, images, intrinsics, cam2ego):
+        """One keyframe's six images (B, N, 3, Hi, Wi) -> its BEV features (B, C, H, W), in its own ego frame."""
+        cameras = lambda x: x.unflatten(0, images.shape[:2])  # (B*N, ...) -> (B, N, ...)
         depth_logits, context = self.image_encoder(images.flatten(0, 1))  # (B*N, Dd, h, w), (B*N, C, h, w)
-        bev = lift_splat(depth_logits.view(B, N, -1, h, w), context.view(B, N, -1, h, w), intrinsics, cam2ego, cfg)
-        bev = torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1)  # (B, C + 2, H, W)
+        return lift_splat(cameras(depth_logits), cameras(context), intrinsics, cam2ego, self.cfg)  # (B, C, H, W)
+
+    def forward(self, images, intrinsics, cam2ego, past2now):
+        cfg, h, (B, frames) = self.cfg, self.cfg.history_frames, images.shape[:2]
+        shapes = dict(images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4))
+        shapes["past2now"] = (frames - 1, 4, 4)
+        for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
+            if tuple(x.shape) != (B, *shapes[name]):
+                expected = ", ".join(map(str, shapes[name]))
+                raise ValueError(f"{name}: expected shape (B, {expected}), got {tuple(x.shape)}")
+        if frames < 1 + h:
+            raise ValueError(f"images hold {frames} keyframe(s) per sample; history_frames = {h} needs {1 + h}")
+        images, past2now = images[:, frames - 1 - h :], past2now[:, frames - 1 - h :]  # the latest 1 + h keyframes
+        if cfg.blind:
+            images = torch.zeros_like(images)
+        bev = self.frame_bev(images[:, -1], intrinsics, cam2ego)  # (B, C, H, W), now
+        if h:
+            with torch.no_grad():  # past keyframes run without gradient, as in BEVDet4D: a quarter of the step's time
+                rig = [x.repeat_interleave(h, 0) for x in (intrinsics, cam2ego)]  # each sample's rig once per frame
+                past = self.frame_bev(images[:, :-1].flatten(0, 1), *rig)  # (B*h, C, H, W), each in its ego frame
+                past = warp_bev(past, past2now.flatten(0, 1), cfg).unflatten(0, (B, h)).flatten(1, 2)  # (B, h*C, H, W)
+            bev = torch.cat([past, bev], 1)  # (B, (h + 1) C, H, W), oldest first
+        bev = torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1)  # (B, (h + 1) C + 2, H, W)
         return self.bev_encoder(bev)  # (B, C' * D, H, W)
 
 
@@ -999,12 +1095,15 @@ class OccupancyDecoder(nn.Module):
 # The downstream heads: one 3x3 convolution and a 1x1 to the task's channels, on the BEV features.
 # semantic: K * D channels, read as K class logits at each of the D heights (channel-to-height, cheaper
 # than 3D convolutions). detection (CenterPoint in miniature), 11 channels: 0 the centre heatmap logit,
-# 1-2 the centre's offset inside its cell, 3 z, 4-6 log size, 7-8 yaw as (sin, cos), 9-10 velocity.
-TASKS = ("semantic", "detection")
+# 1-2 the centre's offset inside its cell, 3 z, 4-6 log size, 7-8 yaw as (sin, cos), 9-10 velocity. motion
+# (FIERY in miniature), 3T + 1 channels: T vehicle-occupancy logits, one per horizon; the heatmap of the
+# vehicles' centres now; and per horizon the offset (x, y) from every vehicle cell to its vehicle's centre now,
+# which links the instances over time (FIERY uses future flow for that).
+TASKS = ("semantic", "detection", "motion")
 
 
 def head_channels(task: str, cfg: Config) -> int:
-    return {"semantic": len(CLASSES) * cfg.grid_shape[0], "detection": 11}[task]
+    return {"semantic": len(CLASSES) * cfg.grid_shape[0], "detection": 11, "motion": 3 * cfg.future_frames + 4}[task]
 
 
 class UniWorld(nn.Module):
@@ -1027,8 +1126,9 @@ class UniWorld(nn.Module):
         if task == "detection":
             nn.init.constant_(self.head[-1].bias[:1], -2.2)  # start the heatmap at p ~ 0.1 (CenterNet's prior)
 
-    def forward(self, images, intrinsics, cam2ego):
-        return self.head(self.encoder(images, intrinsics, cam2ego))
+    def forward(self, batch: dict):
+        """batch: the INPUTS of a sample (see Encoder) -> the head's output."""
+        return self.head(self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"]))
 
 
 # ---- 7. Loss ----------------------------------------------------------------
@@ -1112,6 +1212,46 @@ def detection_loss(out: torch.Tensor, boxes: np.ndarray, cfg: Config) -> torch.T
     return heatmap_focal_loss(out[:, 0], heat) + reg_loss
 
 
+# Motion, FIERY in miniature: per horizon which cells a vehicle covers, its centre now as a heatmap peak, and
+# from every covered cell the offset to that centre, so that a cell at +1.5 s can be given to a vehicle seen now.
+
+
+def motion_targets(ids: np.ndarray):
+    """Instance ids (B, T, H, W) -> vehicle occupancy (B, T, H, W), the heatmap of the vehicles' centres now
+    (B, H, W), the offsets (B, T, 2, H, W) in cells from every cell of a vehicle to its centre now (the mean of its
+    cells now), and where those apply (B, T, H, W): the cells of the vehicles that are there now."""
+    B, T, H, W = ids.shape
+    yy, xx = np.mgrid[:H, :W]
+    heat, offset, valid = (
+        np.zeros((B, H, W), np.float32),
+        np.zeros((B, T, 2, H, W), np.float32),
+        np.zeros(ids.shape, bool),
+    )
+    for b in range(B):
+        for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
+            cx, cy = xx[ids[b, 0] == i].mean(), yy[ids[b, 0] == i].mean()
+            heat[b] = np.maximum(heat[b], np.exp(-((xx - round(cx)) ** 2 + (yy - round(cy)) ** 2) / 2.0))
+            at = ids[b] == i  # (T, H, W)
+            offset[b, :, 0][at], offset[b, :, 1][at], valid[b][at] = (
+                np.broadcast_to(cx - xx, at.shape)[at],
+                np.broadcast_to(cy - yy, at.shape)[at],
+                True,
+            )
+    return ids > 0, heat, offset, valid
+
+
+def motion_loss(out: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
+    """BCE on vehicle occupancy per horizon (vehicle cells weigh 2, as FIERY's), the heatmap focal loss on the
+    centres now, L1 on the offsets; out (B, 3T + 1, H, W)."""
+    T = ids.shape[1]
+    occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
+    pos = torch.tensor(2.0, device=out.device)
+    seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
+    pred = out[:, T + 1 :].unflatten(1, (T, 2)).permute(0, 1, 3, 4, 2)  # (B, T, H, W, 2)
+    reg = F.l1_loss(pred[valid], offset.permute(0, 1, 3, 4, 2)[valid]) if valid.any() else 0.0
+    return seg + heatmap_focal_loss(out[:, T], heat) + reg
+
+
 # ---- 8. Training ------------------------------------------------------------
 # Pre-training is label-free: images, poses and fused-LiDAR occupancy only.
 # Fine-tuning keeps the pre-trained encoder (image encoder, view transform, BEV
@@ -1160,8 +1300,8 @@ def pretrain(cfg: Config, data: dict, device="cpu", steps=None, frames=None, los
     loss = loss or (lambda x, y: focal_loss(x, y, cfg.focal_alpha, cfg.focal_gamma))
 
     def loss_fn(model, data, idx):
-        batch = to_device(data, idx, device, ("images", "intrinsics", "cam2ego", "occupancy"))
-        logits = model(batch["images"], batch["intrinsics"], batch["cam2ego"])  # (B, T, D, H, W)
+        batch = to_device(data, idx, device, INPUTS + ("occupancy",))
+        logits = model(batch)  # (B, T, D, H, W)
         return loss(logits[:, :T], batch["occupancy"][:, :T])
 
     steps = cfg.pretrain_steps if steps is None else steps
@@ -1179,11 +1319,13 @@ def finetune(cfg: Config, data: dict, task="semantic", encoder_state=None, devic
 
     def loss_fn(model, data, idx):
         batch = to_device(data, idx, device)
-        out = model(batch["images"], batch["intrinsics"], batch["cam2ego"])  # (B, head_channels, H, W)
+        out = model(batch)  # (B, head_channels, H, W)
         if task == "semantic":
             target = torch.tensor(data["semantic"][idx], device=device).long()  # (B, D, H, W)
             return F.cross_entropy(semantic_logits(out), target, weight=weights)
-        return detection_loss(out, data["boxes"][idx], cfg)
+        if task == "detection":
+            return detection_loss(out, data["boxes"][idx], cfg)
+        return motion_loss(out, data["motion"][idx])
 
     name = f"finetune {task} ({'scratch' if encoder_state is None else 'pre-trained'})"
     steps = cfg.finetune_steps if steps is None else steps
@@ -1191,17 +1333,11 @@ def finetune(cfg: Config, data: dict, task="semantic", encoder_state=None, devic
 
 
 def load_state(module: nn.Module, state: dict, what: str):
-    """load_state_dict that names every missing, unexpected or mis-shaped key."""
-    own = module.state_dict()
-    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
-    mismatched = [k for k in own if k in state and state[k].shape != own[k].shape]
-    shapes = [f"{k}: {tuple(state[k].shape)} in the file, {tuple(own[k].shape)} here" for k in mismatched]
-    if missing or unexpected or shapes:
-        raise ValueError(
-            f"the {what} checkpoint does not fit this config: missing {missing[:5]}, unexpected "
-            f"{unexpected[:5]}, shape mismatches {shapes[:5]} (was it saved with another Config?)"
-        )
-    module.load_state_dict(state)
+    """load_state_dict, with an error that says which checkpoint does not fit (torch's message names the keys)."""
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as e:
+        raise ValueError(f"the {what} checkpoint does not fit this config (saved with another Config?): {e}") from None
 
 
 def save_checkpoint(model: nn.Module, cfg: Config, path: str):
@@ -1240,7 +1376,7 @@ def predict(model, data, device="cpu", batch_size=8):
     outs = []
     for i in range(0, len(data["images"]), batch_size):
         b = to_device(data, slice(i, i + batch_size), device)
-        outs.append(model(b["images"], b["intrinsics"], b["cam2ego"]).cpu())
+        outs.append(model(b).cpu())
     return torch.cat(outs)
 
 
@@ -1369,6 +1505,55 @@ def detection_metrics(preds: list, gts: list) -> dict:
     return dict(map=m_ap, nds=float(nds), ap={str(d): v for d, v in aps.items()}, **err)
 
 
+def decode_motion(out: torch.Tensor, min_score: float = 0.3) -> np.ndarray:
+    """Motion head output (B, 3T + 1, H, W) -> instance ids (B, T, H, W). The centres now are the 3x3 peaks of
+    the heatmap above min_score; every cell with vehicle probability > 0.5 at a horizon goes to the centre
+    nearest to where its offset points; 0 where no centre was found."""
+    T, (H, W) = (out.shape[1] - 1) // 3, out.shape[-2:]
+    occupied = torch.sigmoid(out[:, :T]) > 0.5  # (B, T, H, W)
+    score = torch.sigmoid(out[:, T])
+    peaks = (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]) & (score > min_score)  # (B, H, W)
+    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    ids = torch.zeros(occupied.shape, dtype=torch.int64)
+    for b in range(len(out)):
+        centres = torch.nonzero(peaks[b]).flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
+        if len(centres):
+            offset = out[b, T + 1 :].unflatten(0, (T, 2))  # (T, 2, H, W)
+            pointed = torch.stack([xx + offset[:, 0], yy + offset[:, 1]], -1)  # (T, H, W, 2)
+            nearest = torch.cdist(pointed.reshape(-1, 2), centres).argmin(1).view(T, H, W)
+            ids[b] = torch.where(occupied[b], nearest + 1, 0)
+    return ids.numpy()
+
+
+def motion_metrics(pred: np.ndarray, true: np.ndarray) -> dict:
+    """Future instance segmentation, scored as FIERY's evaluation does, on instance ids (S, T, H, W), 0 =
+    background: IoU per horizon of the vehicle cells, summed over the set; and VPQ. For VPQ, in every sample and
+    horizon a predicted and a true instance match where their IoU > 0.5; a match of a true instance that was
+    matched earlier in the sample to another predicted id counts as one FP and one FN (an identity switch);
+    unmatched instances are FPs and FNs; VPQ = sum of the matched IoUs / (TP + FP / 2 + FN / 2), over everything."""
+    if pred.shape != true.shape or pred.ndim != 4:
+        raise ValueError(f"motion_metrics expects two (S, T, H, W) id maps; got {pred.shape} and {true.shape}")
+    out = dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])])
+    tp = fp = fn = matched_iou = 0.0
+    for pred_seq, true_seq in zip(pred, true):
+        last_match = {}  # true id -> the predicted id it was last matched to, in this sample
+        for p, g in zip(pred_seq.astype(np.int64), true_seq.astype(np.int64)):
+            n = max(p.max(), g.max()) + 1
+            inter = np.bincount(g.ravel() * n + p.ravel(), minlength=n * n).reshape(n, n)  # [true id, predicted id]
+            union = inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter
+            ious = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+            ious[0, :] = ious[:, 0] = 0  # background is not an instance
+            pairs = np.argwhere(ious > 0.5)  # at most one per instance
+            for t, q in pairs:
+                switched = last_match.get(t, q) != q
+                tp, fp, fn = tp + (not switched), fp + switched, fn + switched
+                matched_iou += 0.0 if switched else ious[t, q]
+                last_match[t] = q
+            fn += len(np.unique(g[g > 0])) - len(pairs)
+            fp += len(np.unique(p[p > 0])) - len(pairs)
+    return dict(out, vpq=float(matched_iou / max(tp + fp / 2 + fn / 2, 1.0)))
+
+
 def fit_thresholds(model, data, device, samples=32) -> list:
     """Per horizon, the probability threshold with the best IoU on (a slice of)
     the *training* data; held-out scenes never choose it."""
@@ -1399,11 +1584,14 @@ def evaluate_pretraining(model, train_data, eval_data, device, frames=None):
 
 
 def evaluate(model: UniWorld, data: dict, device) -> dict:
-    """The downstream model's metrics on `data`: mIoU (semantic) or mAP, NDS and TP errors (detection)."""
+    """The downstream model's metrics on `data`: mIoU (semantic), mAP, NDS and TP errors (detection), or IoU per
+    horizon and VPQ (motion)."""
     out = predict(model, data, device)
     if model.task == "semantic":
         return semantic_metrics(semantic_logits(out).argmax(1).numpy(), data["semantic"])
-    return detection_metrics(decode_boxes(out, model.cfg), list(data["boxes"]))
+    if model.task == "detection":
+        return detection_metrics(decode_boxes(out, model.cfg), list(data["boxes"]))
+    return motion_metrics(decode_motion(out), data["motion"])
 
 
 # ---- 10. Plots --------------------------------------------------------------
@@ -1412,10 +1600,6 @@ def evaluate(model: UniWorld, data: dict, device) -> dict:
 # one colour in every figure.
 
 ARM_COLORS = {"scratch": "gray", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue", "static world": "k"}
-
-
-def arm_color(arm: str, i: int):
-    return ARM_COLORS.get(arm, f"C{4 + i % 6}")
 
 
 def show_bev(ax, image: np.ndarray, cfg: Config, title: str = "", **imshow):
@@ -1484,8 +1668,8 @@ def plot_losses(histories: dict):
 
     fig, axes = plt.subplots(1, len(histories), figsize=(4 * len(histories), 3), squeeze=False)
     for ax, (name, runs) in zip(axes[0], histories.items()):
-        for i, (label, h) in enumerate(runs.items()):
-            ax.plot(h, label=label, lw=1, color=arm_color(label.split(",")[0], i))
+        for label, h in runs.items():
+            ax.plot(h, label=label, lw=1, color=ARM_COLORS.get(label.split(",")[0]))
         ax.set(title=name, xlabel="step", ylabel="loss", yscale="log")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -1522,10 +1706,11 @@ def save_figure(fig, path):
 # per-seed paired differences d: "holds" if mean(d) > 2 standard errors,
 # "fails" if mean(d) < -2 standard errors, a tie otherwise.
 
-METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU")
+METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ")
 LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE", "last step")
 SHOWN = {"occupancy": ("iou", "iou_moving"), "semantic": ("miou",), "detection": ("map", "nds", "mAVE")}
-SHOWN.update({"labels": ("label_density", "label_smear"), "pre-training loss": ("first step", "last step")})
+SHOWN["motion"] = ("iou", "vpq")
+SHOWN["pre-training loss"] = ("first step", "last step")
 QUICK = dict(
     pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1, keyframes_per_scene=2
 )
@@ -1533,12 +1718,13 @@ FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 
 EXPERIMENT_FINETUNE = 3  # experiments fine-tune 3x the demo's steps: at 40 steps scratch cannot use more labels
 TYPO = "printed alpha = 2, gamma = 0.25"
 SCRATCH, PRE_3D, PRE_4D = ("scratch", (), {}), ("3D pre-training", ("3d",), {}), ("4D pre-training", ("4d",), {})
+BLIND, NO_HISTORY = ("blind", (), dict(blind=True)), ("4D, no history", ("4d",), dict(history_frames=0))
 BCE = dict(focal_alpha=0.5, focal_gamma=0.0)  # the focal loss at these values is BCE / 2; Adam does not see the 1/2
 EXPERIMENTS = {  # name -> (arms, label fractions or None for cfg.label_fraction); an arm: (name, pre-training
     # objectives in order, Config overrides for the arm)
-    "demo": ([PRE_4D, SCRATCH], None),
-    "label-efficiency": ([SCRATCH, PRE_3D, PRE_4D], FRACTIONS),
-    "3d-vs-4d": ([SCRATCH, PRE_3D, PRE_4D], None),
+    "demo": ([PRE_4D, SCRATCH, BLIND], None),
+    "label-efficiency": ([SCRATCH, BLIND, PRE_3D, PRE_4D], FRACTIONS),
+    "3d-vs-4d": ([SCRATCH, PRE_3D, PRE_4D, NO_HISTORY], None),
     "fusion-frames": ([SCRATCH] + [(f"{n} keyframes", ("4d",), dict(fused_keyframes=n)) for n in (1, 3, 5)], None),
     "loss": ([SCRATCH, ("focal loss", ("4d",), {}), ("plain BCE", ("4d",), BCE)], None),
 }
@@ -1547,35 +1733,30 @@ EXPERIMENTS = {  # name -> (arms, label fractions or None for cfg.label_fraction
 def experiment_claims(name: str, cfg: Config) -> list:
     """The paper's claims for an experiment: (text or None, a, b), entry a beats entry b; an entry is
     (task, fraction, arm, metric, index into a per-horizon metric or None)."""
-    f, last = cfg.label_fraction, cfg.future_frames
-    down = [("semantic", "miou"), ("detection", "map")]
-    beats = lambda a, b, fa=f, fb=f: [(None, (t, fa, a, m, None), (t, fb, b, m, None)) for t, m in down]
-    moving = lambda arm: ("occupancy", None, arm, "iou_moving", last)
+    f, F, pre3, pre4 = cfg.label_fraction, cfg.future_frames, "3D pre-training", "4D pre-training"
+    beats = lambda a, b, task, metric, fa=f, fb=f, k=None: (None, (task, fa, a, metric, k), (task, fb, b, metric, k))
+    metrics = [("semantic", "miou", None), ("detection", "map", None), ("motion", "iou", F)]  # the headline ones
+    down = lambda a, b, fa=f, fb=f: [beats(a, b, task, m, fa, fb, k) for task, m, k in metrics]
+    motion = lambda a, b, x=f: [beats(a, b, "motion", "iou", x, x, F), beats(a, b, "motion", "vpq", x, x)]
+    static = [beats(pre4, "static world", "occupancy", "iou_moving", None, None, k) for k in (F - 1, F)]
     if name == "demo":
-        return beats("4D pre-training", "scratch") + [(None, moving("4D pre-training"), moving("static world"))]
+        seeing = down(pre4, "scratch") + down("scratch", "blind") + down(pre4, "blind")
+        return seeing + [beats(pre4, "scratch", "motion", "vpq")] + static
     if name == "label-efficiency":
-        every = [claim for x in FRACTIONS for claim in beats("4D pre-training", "scratch", x, x)]
-        return beats("4D pre-training", "scratch", 0.5, 1.0) + every
+        every = [claim for x in FRACTIONS for claim in down(pre4, "scratch", x, x)]
+        return down(pre4, "scratch", 0.5, 1.0) + every + down("scratch", "blind") + motion(pre4, pre3)
     if name == "fusion-frames":
-        return beats("3 keyframes", "1 keyframes") + beats("3 keyframes", "5 keyframes")
+        return down("3 keyframes", "1 keyframes") + down("3 keyframes", "5 keyframes")
     if name == "3d-vs-4d":
-        detection = ("detection", f, "3D pre-training", "map", None), ("detection", f, "4D pre-training", "map", None)
-        return [(None, moving("4D pre-training"), moving("3D pre-training")), (None, *detection)]
+        occupancy = [beats(pre4, pre3, "occupancy", "iou_moving", None, None, F), beats(pre3, pre4, "detection", "map")]
+        history = [
+            beats(pre4, "4D, no history", *m)
+            for m in (("occupancy", "iou_moving", None, None, F), ("detection", "mAVE"), ("motion", "iou", f, f, F))
+        ]
+        return occupancy + motion(pre4, pre3) + motion(pre4, "scratch") + static + history
     typo = ("pre-training loss", None, TYPO)
     falls = (f"with the {TYPO} the loss keeps falling", (*typo, "first step", None), (*typo, "last step", None))
-    return beats("focal loss", "plain BCE") + [falls]
-
-
-def label_stats(cfg: Config, data: dict, samples=24) -> dict:
-    """How full fused labels are (the share of occupied voxels now), and how much they
-    smear: occupied voxels per sample near moving cars (the moving-IoU band) where the
-    scene is free space at the keyframe."""
-    smear = []
-    for seed, kf, occ in list(zip(data["scene"], data["keyframe"], data["occupancy"][:, 0]))[:samples]:
-        scene, t = make_scene(cfg, int(seed)), kf * cfg.keyframe_dt
-        free = label_grid(scene, t, ego_pose(scene, t), cfg) == EMPTY
-        smear.append(int((occ & moving_masks(scene, int(kf), cfg)[0] & free).sum()))
-    return dict(label_density=float(data["occupancy"][:, 0].mean()), label_smear=float(np.mean(smear)))
+    return down("focal loss", "plain BCE") + [falls]
 
 
 def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: int = 0):
@@ -1583,15 +1764,18 @@ def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: 
     models of the last arm, for figures."""
     arms, fractions = EXPERIMENTS[name]
     start, fractions = time.time(), fractions or (cfg.label_fraction,)
-    lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes"), workers)
+    lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes", "motion"), workers)
     ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
     pools = {}  # pre-training data per fusion window
-    for _, objectives, overrides in arms:
-        c = dataclasses.replace(cfg, **overrides)
+    for _, objectives, overrides in arms:  # the images of every pool show cfg.history_frames past keyframes
+        c = dataclasses.replace(cfg, fused_keyframes=overrides.get("fused_keyframes", cfg.fused_keyframes))
         if objectives and c.fused_keyframes not in pools:
             pools[c.fused_keyframes] = build_dataset(c, scene_seeds(c, "pretrain"), ("occupancy",), workers)
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
-    rows, states, models = {}, {}, {}
+    states, models, truth = {}, {}, ev["motion"]  # the motion baselines: the vehicles now held still, and moved on
+    oracle = np.stack([np.where(np.isin(m, m[0][m[0] > 0]), m, 0) for m in truth])  # exactly: velocities are constant
+    rows = {("motion", None, "static world"): motion_metrics(np.repeat(truth[:, :1], truth.shape[1], 1), truth)}
+    rows["motion", None, "oracle"] = motion_metrics(oracle, truth)
     for arm, objectives, overrides in arms:  # pre-training
         c = dataclasses.replace(cfg, **overrides)
         for objective in objectives:
@@ -1604,8 +1788,6 @@ def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: 
             )
             rows["occupancy", None, arm] = dict(scores.pop("model"), threshold=thresholds, loss=loss)
             rows.update({("occupancy", None, baseline): m for baseline, m in scores.items()})
-            if name == "fusion-frames":
-                rows["labels", None, arm] = label_stats(c, pool)
             states[arm] = encoder_state(models["occupancy"])
     if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
         typo = lambda x, y: focal_loss(x, y, 2.0, 0.25)
@@ -1717,7 +1899,7 @@ def demo_figures(cfg: Config, rows: dict, ev: dict, models: dict, folder: str, d
     first = {k: v[:1] for k, v in ev.items()}
     prob = torch.sigmoid(predict(models["occupancy"], first, device)).numpy()[0]
     thresholds = rows["occupancy", None, "4D pre-training"]["threshold"]
-    save_figure(plot_cameras(ev["images"][0], cfg), os.path.join(folder, "cameras.png"))
+    save_figure(plot_cameras(ev["images"][0, -1], cfg), os.path.join(folder, "cameras.png"))
     save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, thresholds), os.path.join(folder, "occupancy.png"))
     losses = {"pre-training": {"4D pre-training": rows["occupancy", None, "4D pre-training"]["loss"]}}
     losses.update({task: {f"{a}, {f:.0%}": r["loss"] for (t, f, a), r in rows.items() if t == task} for task in TASKS})
@@ -1732,14 +1914,14 @@ def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
     import matplotlib.pyplot as plt
 
     panels = [("semantic", "miou"), ("detection", "map"), ("occupancy", "iou" if name == "loss" else "iou_moving")]
-    panels += {"fusion-frames": [("labels", "label_smear")], "loss": [("pre-training loss", "loss")]}.get(name, [])
+    panels += [("pre-training loss", "loss")] * (name == "loss")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.8))
     arms = list(dict.fromkeys(key[2] for key in summary))
     for ax, (task, metric) in zip(axes, panels):
         keys = [k for k in summary if k[0] == task and metric in summary[k]]
         fractions = sorted({k[1] for k in keys if k[1] is not None})
         for key in keys:
-            (mean, std), color = summary[key][metric], arm_color(key[2], arms.index(key[2]))
+            (mean, std), color = summary[key][metric], ARM_COLORS.get(key[2])
             if task == "occupancy":  # over the horizons
                 style = dict(ls="--") if key[2] == "static world" else dict(marker="o", capsize=3)
                 ax.errorbar(np.arange(len(mean)) * cfg.keyframe_dt, mean, std, label=key[2], color=color, **style)
@@ -1757,7 +1939,7 @@ def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
             elif len(fractions) <= 1:
                 ax.bar(arms.index(key[2]), mean, yerr=std, capsize=3, color=color, label=key[2])
                 ax.set_xticks([])
-        title = {"label_smear": "label voxels in free space near moving cars", "loss": f"pre-training loss, {TYPO}"}
+        title = {"loss": f"pre-training loss, {TYPO}"}
         ax.set(title=title.get(metric, f"{task} {METRIC_NAMES.get(metric, metric)} (held-out scenes)"), ylabel=metric)
         if task != "pre-training loss":
             ax.legend(fontsize=7)
@@ -1767,7 +1949,7 @@ def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
 
 
 def training_step(model, opt, batch):
-    loss = focal_loss(model(batch["images"], batch["intrinsics"], batch["cam2ego"]), batch["occupancy"])
+    loss = focal_loss(model(batch), batch["occupancy"])
     opt.zero_grad()
     loss.backward()
     opt.step()
@@ -1776,25 +1958,23 @@ def training_step(model, opt, batch):
 def run_bench(cfg: Config):
     """The speed of what sets the demo's time, as medians of repeats."""
 
-    def ms(fn, repeats=9):
-        fn()
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        return 1000 * float(np.median(times))
+    ms = lambda fn: 1000 * float(np.median(timeit.repeat(fn, number=1, repeat=10)[1:]))  # the first one warms up
 
     scene, keyframes = make_scene(cfg, 0), iter(range(1000))
     t_render = ms(lambda: render_frame(scene, next(keyframes) % 8, cfg))
     print(f"render one keyframe (6 images {cfg.image_size} and a LiDAR sweep): {t_render:.1f} ms (target: <= 100 ms)")
     data = scene_samples(cfg, 1, ("occupancy",))
+    print("one pre-training step (forward, backward, AdamW), ms:       temporal  single-frame")
     for batch_size in (cfg.batch_size, 4):
-        b = to_device(data, list(range(batch_size)), "cpu", ("images", "intrinsics", "cam2ego", "occupancy"))
-        model = UniWorld(cfg)
-        step = functools.partial(training_step, model, torch.optim.AdamW(model.parameters(), cfg.lr, fused=True), b)
+        b = to_device(data, list(range(batch_size)), "cpu", INPUTS + ("occupancy",))
+        times = []
+        for c in (cfg, dataclasses.replace(cfg, history_frames=0)):
+            model = UniWorld(c)
+            times.append(
+                ms(functools.partial(training_step, model, torch.optim.AdamW(model.parameters(), fused=True), b))
+            )
         target = " (target: <= 100 ms)" if batch_size == 4 else ""
-        print(f"one pre-training step, batch {batch_size} (forward, backward, AdamW): {ms(step):.1f} ms{target}")
+        print(f"  batch {batch_size}{'':>50}{times[0]:8.1f}{times[1]:14.1f}{target}")
     points = frustum_points(cfg, b["intrinsics"], b["cam2ego"]).reshape(4, -1, 3)
     feats = torch.randn(*points.shape[:2], cfg.context_channels)
     t_splat = ms(lambda: splat(feats, points, cfg))
