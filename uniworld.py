@@ -46,6 +46,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import glob
+import itertools
 import json
 import math
 import os
@@ -88,6 +90,7 @@ class Config:
     keyframe_dt: float = 0.5  # seconds between keyframes (nuScenes: 2 Hz)
     sweeps_between: int = 1  # LiDAR sweeps between two keyframes, fused into the labels too (nuScenes: 9)
     fused_keyframes: int = 3  # keyframes fused into one occupancy label, centred on it; odd (paper's best: 3)
+    move_cars: bool = False  # fusion moves each moving car's points with its box to the labelled keyframe (Table 7)
     future_frames: int = 3  # F: future keyframes predicted; a sample has T = 1 + F occupancy volumes
     keyframes_per_scene: int = 6  # samples taken from one driving sequence
     history_frames: int = 1  # past keyframes the encoder sees besides the current one (BEVDet4D: 1); 0 = one frame
@@ -140,16 +143,9 @@ class Config:
             ("keyframe_dt lidar_range lr", lambda v: v > 0, "> 0"),
             ("sweeps_between future_frames pretrain_steps finetune_steps", lambda v: v >= 0, ">= 0"),
             ("weight_decay focal_gamma", lambda v: v >= 0, ">= 0"),
-            (
-                "keyframes_per_scene lidar_beams lidar_azimuths image_channels context_channels",
-                lambda v: v >= 1,
-                ">= 1",
-            ),
-            (
-                "bev_width decoder_channels batch_size pretrain_scenes labelled_scenes eval_scenes",
-                lambda v: v >= 1,
-                ">= 1",
-            ),
+            ("keyframes_per_scene lidar_beams lidar_azimuths image_channels", lambda v: v >= 1, ">= 1"),
+            ("context_channels bev_width decoder_channels batch_size", lambda v: v >= 1, ">= 1"),
+            ("pretrain_scenes labelled_scenes eval_scenes", lambda v: v >= 1, ">= 1"),
         ]
         for names, legal, rule in rules:
             for name in names.split():
@@ -390,19 +386,21 @@ def cast_rays(scene: Scene, t: float, origin: np.ndarray, dirs: np.ndarray):
     then boxes, then spheres, each overwriting the hits it is nearer than.
 
     origin (3,), dirs (R, 3). Returns s (R,) (inf on a miss), class id (R,),
-    unit surface normal (R, 3) and base colour (R, 3).
+    unit surface normal (R, 3), base colour (R, 3) and the index of the box hit
+    (R,) (-1: the ground or a sphere).
     """
     R = len(dirs)
     with np.errstate(divide="ignore", invalid="ignore"):
         ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)  # the plane z = 0
     hit = dict(s=ground, cls=np.zeros(R, int), normal=np.tile([0.0, 0.0, 1.0], (R, 1)), color=np.zeros((R, 3)))
+    hit["box"] = np.full(R, -1)
     _hit_boxes(scene, t, origin, dirs, hit)
     _hit_spheres(scene, origin, dirs, hit)
     on_ground = np.isfinite(hit["s"]) & (hit["cls"] == 0)
     p = origin + hit["s"][on_ground, None] * dirs[on_ground]
     hit["cls"][on_ground] = ground_class(scene, p[:, :2])
     hit["color"][on_ground] = _ground_texture(scene, p[:, :2], hit["cls"][on_ground])
-    return hit["s"], hit["cls"], hit["normal"], hit["color"]
+    return hit["s"], hit["cls"], hit["normal"], hit["color"], hit["box"]
 
 
 def _hit_boxes(scene: Scene, t: float, origin, dirs, hit: dict):
@@ -429,7 +427,7 @@ def _hit_boxes(scene: Scene, t: float, origin, dirs, hit: dict):
     n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
     hit["s"][r] = s[r]
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
-    hit["cls"][r] = scene.box_class[near[k]]
+    hit["cls"][r], hit["box"][r] = scene.box_class[near[k]], near[k]
     p_loc = o_loc[k] + s[r, None] * d_hit
     hit["color"][r] = _box_texture(scene.box_color[near[k]], scene.box_class[near[k]], n_loc, p_loc, half[k])
 
@@ -452,7 +450,7 @@ def _hit_spheres(scene: Scene, origin, dirs, hit: dict):
     p = origin + s[r, None] * dirs[r]
     hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
     hit["s"][r] = s[r]
-    hit["cls"][r] = VEGETATION
+    hit["cls"][r], hit["box"][r] = VEGETATION, -1
     leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
     hit["color"][r] = scene.sphere_color[near][k[r]] * leaf[:, None]
 
@@ -527,17 +525,18 @@ def lidar_dirs(cfg: Config) -> np.ndarray:
 def lidar_sweep(scene: Scene, t: float, cfg: Config):
     """One LiDAR revolution at time t (taken as instantaneous).
 
-    Returns points (P, 3) in the ego frame at t and their class ids (P,).
+    Returns points (P, 3) in the ego frame at t, their class ids (P,) and the
+    index of the box each hit (P,), -1 for the ground and tree crowns.
     """
     pose = ego_pose(scene, t)
     origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
     d_ego = lidar_dirs(cfg)
-    dist, cls = np.empty(len(d_ego)), np.empty(len(d_ego), int)
+    dist, cls, box = np.empty(len(d_ego)), np.empty(len(d_ego), int), np.empty(len(d_ego), int)
     for sector in np.array_split(np.arange(len(d_ego)).reshape(cfg.lidar_beams, -1), 8, axis=1):
         sector = sector.ravel()  # cast 45 degree sectors separately, so that culling works
-        dist[sector], cls[sector], _, _ = cast_rays(scene, t, origin, d_ego[sector] @ pose[:3, :3].T)
+        dist[sector], cls[sector], _, _, box[sector] = cast_rays(scene, t, origin, d_ego[sector] @ pose[:3, :3].T)
     ok = dist < cfg.lidar_range
-    return d_ego[ok] * dist[ok, None] + [0, 0, LIDAR_HEIGHT], cls[ok]
+    return d_ego[ok] * dist[ok, None] + [0, 0, LIDAR_HEIGHT], cls[ok], box[ok]
 
 
 def render_cameras(scene: Scene, kf: int, cfg: Config) -> dict:
@@ -552,7 +551,7 @@ def render_cameras(scene: Scene, kf: int, cfg: Config) -> dict:
     for i in range(len(intrinsics)):
         cam2world = pose @ cam2ego[i]
         d = (pix @ np.linalg.inv(intrinsics[i]).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
-        z, _, normal, color = cast_rays(scene, t, cam2world[:3, 3], d)
+        z, _, normal, color, _ = cast_rays(scene, t, cam2world[:3, 3], d)
         length = np.linalg.norm(d, axis=1)  # metres per unit of depth along each ray
         light = 0.45 + 0.55 * np.clip(normal @ SUN, 0, 1)
         fog = np.exp(-np.where(np.isfinite(z), z * length, np.inf) / 60.0)[:, None]
@@ -574,7 +573,7 @@ def render_frame(scene: Scene, kf: int, cfg: Config) -> dict:
     cam2ego (N, 4, 4); lidar (P, 3) ego frame; lidar_labels (P,); ego2world (4, 4).
     """
     frame = render_cameras(scene, kf, cfg)
-    lidar, frame["lidar_labels"] = lidar_sweep(scene, kf * cfg.keyframe_dt, cfg)
+    lidar, frame["lidar_labels"], _ = lidar_sweep(scene, kf * cfg.keyframe_dt, cfg)
     frame["lidar"] = lidar.astype(np.float32)
     return frame
 
@@ -592,7 +591,9 @@ def render_frame(scene: Scene, kf: int, cfg: Config) -> dict:
 
 def fuse_lidar(scene: Scene, kf: int, cfg: Config, num_keyframes=None, ego_kf=None, cache=None, with_labels=False):
     """LiDAR of `num_keyframes` keyframes centred on keyframe kf, plus the sweeps
-    between them, in the ego frame of keyframe `ego_kf` (default kf).
+    between them, in the ego frame of keyframe `ego_kf` (default kf). With
+    cfg.move_cars every moving car's points go with its box to the time of kf
+    (explicit supervision, paper Table 7), so they do not smear.
 
     Returns points (P, 3), and their class ids (P,) if `with_labels`. Pass the
     same `cache` dict for calls on one scene to cast every sweep only once.
@@ -605,13 +606,17 @@ def fuse_lidar(scene: Scene, kf: int, cfg: Config, num_keyframes=None, ego_kf=No
     world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
     points, labels = [], []
     for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
+        t = sweep * cfg.keyframe_dt / per
         if sweep not in cache:
-            t = sweep * cfg.keyframe_dt / per
-            p, c = lidar_sweep(scene, t, cfg)
+            p, c, box = lidar_sweep(scene, t, cfg)
             pose = ego_pose(scene, t)
-            cache[sweep] = (p @ pose[:3, :3].T + pose[:3, 3], c)  # ego(t) -> world
-        points.append(cache[sweep][0])
-        labels.append(cache[sweep][1])
+            cache[sweep] = (p @ pose[:3, :3].T + pose[:3, 3], c, box)  # ego(t) -> world
+        world, c, box = cache[sweep]
+        if cfg.move_cars:  # the velocity of the box each point is on (0 for static ones and for the ground)
+            v = np.where(box[:, None] >= 0, scene.box_velocity[box], 0.0)
+            world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
+        points.append(world)
+        labels.append(c)
     points = np.concatenate(points) @ world2ego[:3, :3].T + world2ego[:3, 3]  # world -> ego(ego_kf)
     return (points, np.concatenate(labels)) if with_labels else points
 
@@ -726,6 +731,24 @@ def vehicle_footprints(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     return np.stack([box_ids(scene, t, cells, scene.box_class == VEHICLE) for t in times]).astype(np.int16)
 
 
+def depth_targets(points: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarray, cfg: Config) -> np.ndarray:
+    """Targets of monocular depth pre-training, as BEVDepth supervises depth: LiDAR points (P, 3) in the ego
+    frame, projected into every camera -> (N, h, w) int8, per feature cell the depth bin of its nearest return,
+    -1 where no return falls or the nearest is outside the bins. Cell j holds the pixels u in [s j - 1/2,
+    s j + s - 1/2) (s = FEATURE_STRIDE, pixel centres at integers)."""
+    (h, w), (d0, _, step) = cfg.feature_size, cfg.depth_bins
+    out = np.full((len(intrinsics), h * w), np.inf)
+    for n, (K, c2e) in enumerate(zip(intrinsics, cam2ego)):
+        p = (points - c2e[:3, 3]) @ c2e[:3, :3]  # (P, 3) in the camera frame: R^T (p - t)
+        p = p[p[:, 2] > 1e-3]
+        u, v = (p @ K.T)[:, :2].T / p[:, 2]
+        j, i = np.floor((u + 0.5) / FEATURE_STRIDE).astype(int), np.floor((v + 0.5) / FEATURE_STRIDE).astype(int)
+        inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
+        np.minimum.at(out[n], i[inside] * w + j[inside], p[inside, 2])  # the nearest return of every cell
+    bins = np.floor((out - d0) / step)
+    return np.where((bins >= 0) & (bins < cfg.num_depth_bins), bins, -1).reshape(-1, h, w).astype(np.int8)
+
+
 # ---- 5. Datasets ------------------------------------------------------------
 # A sample is one keyframe: the six images and the rig (what the model sees)
 # and its labels. Scenes are split by seed into three disjoint pools, so no
@@ -766,6 +789,9 @@ def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
             sample["moving"] = moving_masks(scene, kf, cfg)
         if "motion" in labels:
             sample["motion"] = vehicle_footprints(scene, kf, cfg)
+        if "depth" in labels:  # the keyframe's own sweep
+            lidar = fuse_lidar(scene, kf, dataclasses.replace(cfg, move_cars=False), 1, cache=cache)
+            sample["depth"] = depth_targets(lidar, frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg)
         if "boxes" in labels:
             boxes = vehicle_boxes(scene, kf, cfg)[:MAX_BOXES]
             sample["boxes"] = np.concatenate([boxes, np.full((MAX_BOXES - len(boxes), 9), np.nan)]).astype(np.float32)
@@ -818,8 +844,9 @@ def write_json(path: str, obj):
 # for the notebooks and tests. The suite regenerates it and compares.
 TINY_SEEDS = (7, 8)
 DATA_FIELDS = tuple(  # the Config fields the data depend on: grid, time, sensors and world
-    "pc_range voxel_size keyframe_dt sweeps_between fused_keyframes future_frames keyframes_per_scene image_size "
-    "history_frames camera_fov back_camera_fov lidar_beams lidar_elevation lidar_azimuths lidar_range".split()
+    "pc_range voxel_size keyframe_dt sweeps_between fused_keyframes move_cars future_frames keyframes_per_scene "
+    "history_frames image_size camera_fov back_camera_fov lidar_beams lidar_elevation lidar_azimuths "
+    "lidar_range".split()
 )
 
 
@@ -900,26 +927,13 @@ def frustum_points(cfg: Config, intrinsics: torch.Tensor, cam2ego: torch.Tensor)
     s, (h, w) = FEATURE_STRIDE, cfg.feature_size
     like = dict(device=intrinsics.device, dtype=intrinsics.dtype)
     depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins, **like) + 0.5) * cfg.depth_bins[2]  # (Dd,)
-    v = s * torch.arange(h, **like) + (s - 1) / 2
-    u = s * torch.arange(w, **like) + (s - 1) / 2
-    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    centre = lambda n: s * torch.arange(n, **like) + (s - 1) / 2  # of the cells' pixels, along one axis
+    vv, uu = torch.meshgrid(centre(h), centre(w), indexing="ij")
     pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)  # (h, w, 3) homogeneous pixel centres
     rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(intrinsics), pix)  # (..., N, h, w, 3), z = 1
     pts = rays[..., None, :, :, :] * depth[:, None, None, None]  # (..., N, Dd, h, w, 3) camera frame
     rotated = torch.einsum("...ij,...dhwj->...dhwi", cam2ego[..., :3, :3], pts)  # (..., N, Dd, h, w, 3)
     return rotated + cam2ego[..., None, None, None, :3, 3]  # ego frame
-
-
-def bev_cells(points: torch.Tensor, cfg: Config):
-    """Ego points (B, P, 3) -> flat index into (B, H, W) of each point's BEV cell
-    (B, P), and whether the point lies inside the grid on every axis (B, P)."""
-    D, H, W = cfg.grid_shape
-    lo = torch.tensor(cfg.pc_range[:3], device=points.device, dtype=points.dtype)
-    size = torch.tensor(cfg.voxel_size, device=points.device, dtype=points.dtype)
-    idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
-    inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
-    batch = torch.arange(len(points), device=points.device)[:, None]
-    return (batch * H + idx[..., 1]) * W + idx[..., 0], inside
 
 
 def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -934,9 +948,11 @@ def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Te
             f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; got features "
             f"{tuple(features.shape)} and points {tuple(points.shape)}"
         )
-    B, P, C = features.shape
-    _, H, W = cfg.grid_shape
-    cell, inside = bev_cells(points, cfg)
+    (B, _, C), (D, H, W) = features.shape, cfg.grid_shape
+    lo, size = (torch.tensor(x, device=points.device, dtype=points.dtype) for x in (cfg.pc_range[:3], cfg.voxel_size))
+    idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
+    inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
+    cell = (torch.arange(B, device=points.device)[:, None] * H + idx[..., 1]) * W + idx[..., 0]  # (B, P) flat ids
     cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
     bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))  # (B*H*W+1, C)
     return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
@@ -1176,18 +1192,23 @@ def semantic_logits(out: torch.Tensor) -> torch.Tensor:
 # (a Gaussian around its centre cell), and its box is regressed at that cell.
 
 
+def gaussian(ix: int, iy: int, H: int, W: int) -> np.ndarray:
+    """(H, W): a Gaussian bump of sigma 1 cell, exactly 1 at cell (iy, ix): one object centre on a heatmap."""
+    yy, xx = np.mgrid[:H, :W]
+    return np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / 2.0)
+
+
 def detection_targets(boxes: np.ndarray, cfg: Config):
     """Boxes (B, M, 9) NaN-padded -> heatmap (B, H, W), regression targets
     (B, 10, H, W) in the head's channel order without the heatmap, and a mask
     (B, H, W) of the centre cells where the regression is trained."""
     B, (_, H, W) = len(boxes), cfg.grid_shape
     heat, reg, mask = np.zeros((B, H, W), np.float32), np.zeros((B, 10, H, W), np.float32), np.zeros((B, H, W), bool)
-    yy, xx = np.mgrid[:H, :W]
     for b in range(B):
         for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
             fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
             ix, iy = math.floor(fx), math.floor(fy)
-            heat[b] = np.maximum(heat[b], np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / 2.0))  # sigma = 1 cell
+            heat[b] = np.maximum(heat[b], gaussian(ix, iy, H, W))
             size = np.log([length, width, height])
             reg[b, :, iy, ix] = [fx - ix, fy - iy, z, *size, math.sin(yaw), math.cos(yaw), vx, vy]
             mask[b, iy, ix] = True
@@ -1220,8 +1241,7 @@ def motion_targets(ids: np.ndarray):
     """Instance ids (B, T, H, W) -> vehicle occupancy (B, T, H, W), the heatmap of the vehicles' centres now
     (B, H, W), the offsets (B, T, 2, H, W) in cells from every cell of a vehicle to its centre now (the mean of its
     cells now), and where those apply (B, T, H, W): the cells of the vehicles that are there now."""
-    B, T, H, W = ids.shape
-    yy, xx = np.mgrid[:H, :W]
+    (B, T, H, W), (yy, xx) = ids.shape, np.mgrid[: ids.shape[2], : ids.shape[3]]
     heat, offset, valid = (
         np.zeros((B, H, W), np.float32),
         np.zeros((B, T, 2, H, W), np.float32),
@@ -1230,13 +1250,11 @@ def motion_targets(ids: np.ndarray):
     for b in range(B):
         for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
             cx, cy = xx[ids[b, 0] == i].mean(), yy[ids[b, 0] == i].mean()
-            heat[b] = np.maximum(heat[b], np.exp(-((xx - round(cx)) ** 2 + (yy - round(cy)) ** 2) / 2.0))
-            at = ids[b] == i  # (T, H, W)
-            offset[b, :, 0][at], offset[b, :, 1][at], valid[b][at] = (
-                np.broadcast_to(cx - xx, at.shape)[at],
-                np.broadcast_to(cy - yy, at.shape)[at],
-                True,
-            )
+            heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
+            at = ids[b] == i  # (T, H, W): its cells at every horizon
+            offset[b, :, 0] += np.where(at, cx - xx, 0)  # the instances are disjoint, so each cell gets one
+            offset[b, :, 1] += np.where(at, cy - yy, 0)
+            valid[b] |= at
     return ids > 0, heat, offset, valid
 
 
@@ -1265,56 +1283,69 @@ def seed_everything(seed: int):
     torch.manual_seed(seed)
 
 
-def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="train", log_every=25):
+def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="train", log_every=25, on_step=None):
     """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
     cfg.batch_size samples, in shuffled epochs. Returns the loss history."""
     model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
-    n, order, history, start = len(data["images"]), [], [], time.time()
-    gen = np.random.default_rng(cfg.seed)
+    gen, n, history, start = np.random.default_rng(cfg.seed), len(data["images"]), [], time.time()
+    order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size // n + 1)])  # shuffled epochs
     for step in range(steps):
-        if len(order) < cfg.batch_size:
-            order = list(gen.permutation(n)) + order
-        idx = sorted(order[: cfg.batch_size])
-        order = order[cfg.batch_size :]
-        loss = loss_fn(model, data, idx)
+        loss = loss_fn(model, data, np.sort(order[step * cfg.batch_size : (step + 1) * cfg.batch_size]))
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         history.append(loss.item())
+        if on_step:
+            on_step(step + 1, model)
+            model.train()
         if log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
             loss_avg, seconds = np.mean(history[-log_every:]), time.time() - start
             print(f"  {name} step {step + 1:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
     return history
 
 
-def pretrain(cfg: Config, data: dict, device="cpu", steps=None, frames=None, loss=None, log_every=25):
-    """Label-free 4D occupancy pre-training (paper Sec. 3.1.2, Eq. 1). `frames` limits
-    the supervised horizons (1 = 3D pre-training of the current frame only,
-    as Occ-BEV); `loss(logits, targets)` replaces the focal loss. Returns the
-    model and its loss history."""
+OBJECTIVES = ("4d", "3d", "depth")
+
+
+def pretrain(cfg: Config, data: dict, device="cpu", steps=None, objective="4d", init=None, loss=None, log_every=25):
+    """Label-free pre-training. objective "4d": occupancy now and at the F
+    next keyframes (paper Sec. 3.1.2, Eq. 1); "3d": the current occupancy only
+    (Occ-BEV, the paper's UniWorld-3D); "depth": each camera's depth bins
+    against its projected LiDAR (monocular depth pre-training, as DD3D;
+    supervised as BEVDepth does), which trains the image encoder alone. `init`:
+    an encoder state to start from; `loss(logits, targets)` replaces the focal
+    loss. Returns the model and its loss history."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective = {objective!r}: choose one of {OBJECTIVES}")
     seed_everything(cfg.seed)
-    model, T, device = UniWorld(cfg), 1 + cfg.future_frames if frames is None else frames, torch.device(device)
+    model, device, T = UniWorld(cfg), torch.device(device), 1 if objective == "3d" else 1 + cfg.future_frames
+    if init is not None:
+        load_state(model.encoder, init, "encoder")
     loss = loss or (lambda x, y: focal_loss(x, y, cfg.focal_alpha, cfg.focal_gamma))
+    target = "depth" if objective == "depth" else "occupancy"
 
     def loss_fn(model, data, idx):
-        batch = to_device(data, idx, device, INPUTS + ("occupancy",))
-        logits = model(batch)  # (B, T, D, H, W)
-        return loss(logits[:, :T], batch["occupancy"][:, :T])
+        batch = to_device(data, idx, device, INPUTS + (target,))
+        if objective == "depth":  # the current keyframe's images, each on its own
+            logits = model.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
+            return F.cross_entropy(logits, batch["depth"].flatten(0, 1).long(), ignore_index=-1)
+        return loss(model(batch)[:, :T], batch["occupancy"][:, :T])  # (B, T, D, H, W)
 
     steps = cfg.pretrain_steps if steps is None else steps
-    return model, train(model, loss_fn, data, steps, cfg, device, "pretrain", log_every)
+    return model, train(model, loss_fn, data, steps, cfg, device, f"pretrain {objective}", log_every)
 
 
-def finetune(cfg: Config, data: dict, task="semantic", encoder_state=None, device="cpu", steps=None, log_every=25):
-    """Fine-tune on a downstream task from scratch (encoder_state None) or from
-    a pre-trained encoder's state dict. Returns the model and its loss history."""
+def finetune(cfg: Config, data: dict, task="semantic", init=None, device="cpu", steps=None, log_every=25, on_step=None):
+    """Fine-tune on a downstream task from scratch (init None) or from a
+    pre-trained encoder's state dict, `init`; on_step(step, model) is called
+    after every step. Returns the model and its loss history."""
     seed_everything(cfg.seed + 1)
     model, device = UniWorld(cfg, task), torch.device(device)
-    if encoder_state is not None:
-        load_state(model.encoder, encoder_state, "encoder")
+    if init is not None:
+        load_state(model.encoder, init, "encoder")
     weights = class_weights(data["semantic"]).to(device) if task == "semantic" else None
 
     def loss_fn(model, data, idx):
@@ -1327,9 +1358,9 @@ def finetune(cfg: Config, data: dict, task="semantic", encoder_state=None, devic
             return detection_loss(out, data["boxes"][idx], cfg)
         return motion_loss(out, data["motion"][idx])
 
-    name = f"finetune {task} ({'scratch' if encoder_state is None else 'pre-trained'})"
+    name = f"finetune {task} ({'scratch' if init is None else 'pre-trained'})"
     steps = cfg.finetune_steps if steps is None else steps
-    return model, train(model, loss_fn, data, steps, cfg, device, name, log_every)
+    return model, train(model, loss_fn, data, steps, cfg, device, name, log_every, on_step)
 
 
 def load_state(module: nn.Module, state: dict, what: str):
@@ -1565,16 +1596,16 @@ def fit_thresholds(model, data, device, samples=32) -> list:
     ]
 
 
-def evaluate_pretraining(model, train_data, eval_data, device, frames=None):
+def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     """Occupancy IoU per horizon on held-out scenes, over all voxels and over
     the moving-object band, of the model and of two baselines: the static world
     (the current *target* copied forward: ground truth) and all occupied. A
-    model trained on `frames` = 1 (3D) knows no future: its current prediction
+    model pre-trained on the "3d" objective knows no future: its current prediction
     is held still. Returns {name: metrics}, the probabilities (S, T, D, H, W)
     and the thresholds."""
     thresholds = fit_thresholds(model, train_data, device)
     prob = torch.sigmoid(predict(model, eval_data, device)).numpy()  # (S, T, D, H, W)
-    if frames == 1:
+    if objective == "3d":
         prob, thresholds = np.repeat(prob[:, :1], prob.shape[1], 1), thresholds[:1] * prob.shape[1]
     occ = eval_data["occupancy"]
     model_pred = prob > np.array(thresholds)[None, :, None, None, None]
@@ -1701,117 +1732,162 @@ def save_figure(fig, path):
 # The demo and every experiment run one loop: per seed, pre-train each arm's
 # encoder (or not), fine-tune it on each task at each label fraction, and keep
 # every held-out number in one table, {(task, label fraction, arm): metrics},
-# where task "occupancy" (fraction None) holds the pre-training rows. A claim
-# says that one entry beats another; over several seeds it is decided on the
-# per-seed paired differences d: "holds" if mean(d) > 2 standard errors,
-# "fails" if mean(d) < -2 standard errors, a tie otherwise.
+# where the pre-training rows (task "occupancy") and the baselines have
+# fraction None. A claim says that one entry beats another; over several seeds
+# it is decided on the per-seed paired differences d: "holds" if mean(d) > 2
+# standard errors, "fails" if mean(d) < -2 standard errors, a tie otherwise.
 
 METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ")
-LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE", "last step")
-SHOWN = {"occupancy": ("iou", "iou_moving"), "semantic": ("miou",), "detection": ("map", "nds", "mAVE")}
-SHOWN["motion"] = ("iou", "vpq")
-SHOWN["pre-training loss"] = ("first step", "last step")
+LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")
+SHOWN = dict(occupancy=("iou", "iou_moving"), semantic=("miou",), detection=("map", "nds", "mAVE"))
+SHOWN.update(motion=("iou", "vpq"), loss=("printed typo",))
 QUICK = dict(
     pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1, keyframes_per_scene=2
 )
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
-EXPERIMENT_FINETUNE = 3  # experiments fine-tune 3x the demo's steps: at 40 steps scratch cannot use more labels
-TYPO = "printed alpha = 2, gamma = 0.25"
-SCRATCH, PRE_3D, PRE_4D = ("scratch", (), {}), ("3D pre-training", ("3d",), {}), ("4D pre-training", ("4d",), {})
-BLIND, NO_HISTORY = ("blind", (), dict(blind=True)), ("4D, no history", ("4d",), dict(history_frames=0))
-BCE = dict(focal_alpha=0.5, focal_gamma=0.0)  # the focal loss at these values is BCE / 2; Adam does not see the 1/2
-EXPERIMENTS = {  # name -> (arms, label fractions or None for cfg.label_fraction); an arm: (name, pre-training
-    # objectives in order, Config overrides for the arm)
-    "demo": ([PRE_4D, SCRATCH, BLIND], None),
-    "label-efficiency": ([SCRATCH, BLIND, PRE_3D, PRE_4D], FRACTIONS),
-    "3d-vs-4d": ([SCRATCH, PRE_3D, PRE_4D, NO_HISTORY], None),
-    "fusion-frames": ([SCRATCH] + [(f"{n} keyframes", ("4d",), dict(fused_keyframes=n)) for n in (1, 3, 5)], None),
-    "loss": ([SCRATCH, ("focal loss", ("4d",), {}), ("plain BCE", ("4d",), BCE)], None),
+CHECKPOINTS = (1, 3, 9, 27)  # --experiment convergence scores one fine-tuning run at these multiples of finetune_steps
+EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
+TYPO = dict(focal_alpha=2.0, focal_gamma=0.25)  # the paper's printed values, which Config refuses
+S, BL, P3, P4, DE = "scratch", "blind", "3D pre-training", "4D pre-training", "depth"  # the arms' names
+ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; Config overrides of the arm)
+    S: ((), {}),
+    BL: ((), dict(blind=True)),
+    P3: (("3d",), {}),
+    P4: (("4d",), {}),
+    DE: (("depth",), {}),
+    "depth, then 4D": (("depth", "4d"), {}),
+    "4D, no history": (("4d",), dict(history_frames=0)),
+    "1 keyframe": (("3d",), dict(fused_keyframes=1)),
+    "3 keyframes": (("3d",), {}),
+    "5 keyframes": (("3d",), dict(fused_keyframes=5)),
+    "3, moving cars moved": (("3d",), dict(move_cars=True)),
+    "focal loss": (("4d",), {}),
+    "plain BCE": (("4d",), dict(focal_alpha=0.5, focal_gamma=0.0)),  # = BCE / 2
+}
+EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), tasks, seeds by default)
+    "demo": ((P4, S, BL), None, TASKS, 1),
+    "label-efficiency": ((S, P3, P4), FRACTIONS, TASKS, 3),
+    "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 5),
+    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 5),
+    "convergence": ((S, DE, P4), None, ("semantic", "detection"), 3),
+    "fusion-frames": ((S, "1 keyframe", "3 keyframes", "5 keyframes", "3, moving cars moved"), None, TASKS, 3),
+    "loss": ((S, "focal loss", "plain BCE"), None, TASKS, 5),
+}
+HEADLINE = (("semantic", "miou"), ("detection", "map"), ("motion", "iou", -1))  # -1: the last horizon, +1.5 s
+MOVING, HISTORY = (("occupancy", "iou_moving", -2), ("occupancy", "iou_moving", -1)), (("detection", "mAVE"),)
+MOTION = (("motion", "iou", -1), ("motion", "vpq"))
+PAPER = dict(
+    helps="BEVFormer mAP 0.416 -> 0.432 (Table 2); BEVerse future IoU 38.7 -> 40.5, VPQ 33.3 -> 35.0 (Table 1)",
+    motion="BEVerse future IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, 3D -> 4D pre-training (Table 1)",
+    labels="UniWorld-3D with 75% of the labels matches BEVFormer with all of them (Fig. 4)",
+    dd3d="DETR3D: DD3D depth pre-training 0.412 mAP, DD3D + UniWorld-3D 0.431 (Table 3)",
+    curve="Occ-BEV: +4 NDS after the first epoch, and still ahead after 24 (Fig. 3)",
+)
+CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, or (arm, label fraction)
+    "demo": [
+        (P4, S, HEADLINE + MOTION[1:], PAPER["helps"]),
+        (S, BL, HEADLINE, ""),
+        (P4, BL, HEADLINE, ""),
+        (P4, "static world", MOVING, ""),
+    ],
+    "label-efficiency": [((arm, 0.5), (S, 1.0), HEADLINE, PAPER["labels"]) for arm in (P3, P4)]
+    + [((P4, x), (S, x), HEADLINE, PAPER["helps"]) for x in FRACTIONS]
+    + [(P4, P3, MOTION, PAPER["motion"])],
+    "3d-vs-4d": [
+        (P4, P3, MOVING[1:] + MOTION, PAPER["motion"]),
+        (P3, P4, HEADLINE[1:2], "mAP 0.438 (3D), 0.432 (4D)"),
+        (P4, "static world", MOVING, ""),
+        (P4, "4D, no history", MOVING[1:] + HISTORY + MOTION, ""),
+        (P4, S, HEADLINE, PAPER["helps"]),
+        (S, BL, HEADLINE, ""),
+        (P4, BL, HEADLINE, ""),
+    ],
+    "depth": [
+        ("depth, then 4D", DE, HEADLINE, PAPER["dd3d"]),
+        (P4, DE, HEADLINE, PAPER["dd3d"]),
+        (P3, DE, HEADLINE, PAPER["dd3d"]),
+        (DE, S, HEADLINE, ""),
+    ],
+    "convergence": [
+        (arm, S, [(t, m, k) for t, m in HEADLINE[:2] for k in (0, -1)], PAPER["curve"]) for arm in (P4, DE)
+    ],
+    "fusion-frames": [
+        ("3 keyframes", "1 keyframe", HEADLINE, "mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
+        ("3 keyframes", "5 keyframes", HEADLINE, "mAP 0.438 (3 keyframes), 0.429 (5) (Table 5)"),
+        ("3, moving cars moved", "3 keyframes", HEADLINE, "mAP 0.438 -> 0.448 with labels (Table 7)"),
+    ],
+    "loss": [("focal loss", "plain BCE", HEADLINE, ""), ("first step", "last step", (("loss", "printed typo"),), "")],
 }
 
 
 def experiment_claims(name: str, cfg: Config) -> list:
-    """The paper's claims for an experiment: (text or None, a, b), entry a beats entry b; an entry is
-    (task, fraction, arm, metric, index into a per-horizon metric or None)."""
-    f, F, pre3, pre4 = cfg.label_fraction, cfg.future_frames, "3D pre-training", "4D pre-training"
-    beats = lambda a, b, task, metric, fa=f, fb=f, k=None: (None, (task, fa, a, metric, k), (task, fb, b, metric, k))
-    metrics = [("semantic", "miou", None), ("detection", "map", None), ("motion", "iou", F)]  # the headline ones
-    down = lambda a, b, fa=f, fb=f: [beats(a, b, task, m, fa, fb, k) for task, m, k in metrics]
-    motion = lambda a, b, x=f: [beats(a, b, "motion", "iou", x, x, F), beats(a, b, "motion", "vpq", x, x)]
-    static = [beats(pre4, "static world", "occupancy", "iou_moving", None, None, k) for k in (F - 1, F)]
-    if name == "demo":
-        seeing = down(pre4, "scratch") + down("scratch", "blind") + down(pre4, "blind")
-        return seeing + [beats(pre4, "scratch", "motion", "vpq")] + static
-    if name == "label-efficiency":
-        every = [claim for x in FRACTIONS for claim in down(pre4, "scratch", x, x)]
-        return down(pre4, "scratch", 0.5, 1.0) + every + down("scratch", "blind") + motion(pre4, pre3)
-    if name == "fusion-frames":
-        return down("3 keyframes", "1 keyframes") + down("3 keyframes", "5 keyframes")
-    if name == "3d-vs-4d":
-        occupancy = [beats(pre4, pre3, "occupancy", "iou_moving", None, None, F), beats(pre3, pre4, "detection", "map")]
-        history = [
-            beats(pre4, "4D, no history", *m)
-            for m in (("occupancy", "iou_moving", None, None, F), ("detection", "mAVE"), ("motion", "iou", f, f, F))
-        ]
-        return occupancy + motion(pre4, pre3) + motion(pre4, "scratch") + static + history
-    typo = ("pre-training loss", None, TYPO)
-    falls = (f"with the {TYPO} the loss keeps falling", (*typo, "first step", None), (*typo, "last step", None))
-    return down("focal loss", "plain BCE") + [falls]
+    """CLAIMS[name] as (a, b, paper): entry a beats entry b; an entry is (task, fraction, arm, metric, index into
+    a list-valued metric or None), the fraction cfg.label_fraction for a downstream task unless given."""
+    out = []
+    for a, b, metrics, paper in CLAIMS[name]:
+        for task, metric, *index in metrics:
+            entries = []
+            for arm in (a, b):
+                arm, fraction = arm if isinstance(arm, tuple) else (arm, cfg.label_fraction if task in TASKS else None)
+                entries.append((task, fraction, arm, metric, index[0] if index else None))
+            out.append((*entries, paper))
+    return out
 
 
 def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: int = 0):
-    """One seed of an experiment. Returns its table {(task, fraction, arm): metrics}, the held-out data, and the
-    models of the last arm, for figures."""
-    arms, fractions = EXPERIMENTS[name]
+    """One seed of an experiment: its table {(task, fraction, arm): metrics}, the held-out data and the models of
+    the last arm, for the demo's figures."""
+    arms, fractions, tasks, _ = EXPERIMENTS[name]
     start, fractions = time.time(), fractions or (cfg.label_fraction,)
     lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes", "motion"), workers)
     ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
-    pools = {}  # pre-training data per fusion window
-    for _, objectives, overrides in arms:  # the images of every pool show cfg.history_frames past keyframes
-        c = dataclasses.replace(cfg, fused_keyframes=overrides.get("fused_keyframes", cfg.fused_keyframes))
-        if objectives and c.fused_keyframes not in pools:
-            pools[c.fused_keyframes] = build_dataset(c, scene_seeds(c, "pretrain"), ("occupancy",), workers)
+    labels = ("occupancy",) + ("depth",) * any(DE in ARMS[arm][0] for arm in arms)
+    label_config = lambda arm: tuple((k, v) for k, v in ARMS[arm][1].items() if k in ("fused_keyframes", "move_cars"))
+    pools = {}  # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
+    for key in {label_config(arm) for arm in arms if ARMS[arm][0]}:
+        pools[key] = build_dataset(dataclasses.replace(cfg, **dict(key)), scene_seeds(cfg, "pretrain"), labels, workers)
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
     states, models, truth = {}, {}, ev["motion"]  # the motion baselines: the vehicles now held still, and moved on
-    oracle = np.stack([np.where(np.isin(m, m[0][m[0] > 0]), m, 0) for m in truth])  # exactly: velocities are constant
+    oracle = np.stack([np.where(np.isin(m, m[0][m[0] > 0]), m, 0) for m in truth])  # exact: velocities are constant
     rows = {("motion", None, "static world"): motion_metrics(np.repeat(truth[:, :1], truth.shape[1], 1), truth)}
     rows["motion", None, "oracle"] = motion_metrics(oracle, truth)
-    for arm, objectives, overrides in arms:  # pre-training
-        c = dataclasses.replace(cfg, **overrides)
+    for arm in arms:  # pre-training, each objective in turn, for the same total number of steps
+        (objectives, overrides), pool = ARMS[arm], pools.get(label_config(arm))
         for objective in objectives:
-            pool = pools[c.fused_keyframes]
-            models["occupancy"], loss = pretrain(
-                c, pool, device, frames=1 if objective == "3d" else None, log_every=log_every
+            c = dataclasses.replace(cfg, **overrides)
+            model, loss = pretrain(
+                c, pool, device, cfg.pretrain_steps // len(objectives), objective, states.get(arm), log_every=log_every
             )
-            scores, _, thresholds = evaluate_pretraining(
-                models["occupancy"], pool, ev, device, 1 if objective == "3d" else None
-            )
+            states[arm] = encoder_state(model)
+        if objectives[-1:] in (("3d",), ("4d",)):
+            scores, _, thresholds = evaluate_pretraining(model, pool, ev, device, objectives[-1])
             rows["occupancy", None, arm] = dict(scores.pop("model"), threshold=thresholds, loss=loss)
             rows.update({("occupancy", None, baseline): m for baseline, m in scores.items()})
-            states[arm] = encoder_state(models["occupancy"])
+            models["occupancy"] = model
     if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
-        typo = lambda x, y: focal_loss(x, y, 2.0, 0.25)
-        steps = max(cfg.pretrain_steps // 5, 2)
-        loss = pretrain(cfg, pools[cfg.fused_keyframes], device, steps, loss=typo, log_every=0)[1]
-        rows["pre-training loss", None, TYPO] = {"first step": loss[0], "last step": loss[-1], "loss": loss}
-    for arm, _, overrides in arms:  # fine-tuning
-        c = dataclasses.replace(cfg, **overrides)
-        for fraction in fractions:
-            for task in TASKS:
-                part = subset(lab, fraction)
-                models[task], loss = finetune(c, part, task, states.get(arm), device, log_every=log_every)
-                scenes = len(set(part["scene"].tolist()))
-                rows[task, fraction, arm] = dict(evaluate(models[task], ev, device), scenes=scenes, loss=loss)
+        typo = lambda x, y: focal_loss(x, y, TYPO["focal_alpha"], TYPO["focal_gamma"])
+        loss = pretrain(cfg, pools[()], device, max(cfg.pretrain_steps // 5, 2), loss=typo, log_every=0)[1]
+        for step, i in (("first step", 0), ("last step", -1)):
+            rows["loss", None, step] = {"printed typo": loss[i], "curve": loss}
+    checkpoints = [n * cfg.finetune_steps for n in (CHECKPOINTS if name == "convergence" else (1,))]
+    for arm, fraction, task in itertools.product(arms, fractions, tasks):  # fine-tuning, scored at each checkpoint
+        c, part, scores = dataclasses.replace(cfg, **ARMS[arm][1]), subset(lab, fraction), []
+        keep = lambda step, model, s=scores: step in checkpoints and s.append(evaluate(model, ev, device))
+        models[task], loss = finetune(c, part, task, states.get(arm), device, checkpoints[-1], log_every, keep)
+        listed = {k: [x[k] for x in scores] for k in scores[0] if not isinstance(scores[0][k], dict)}
+        metrics = scores[0] if len(scores) == 1 else listed  # over the checkpoints
+        rows[task, fraction, arm] = dict(metrics, scenes=len(set(part["scene"].tolist())), loss=loss)
     return rows, ev, models
 
 
 def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", workers: int = 2) -> dict:
-    """An experiment (or the demo, one seed) over `seeds` seeds: prints the table and the claims, writes
-    results.json and a figure."""
+    """An experiment (or the demo) over `seeds` seeds: prints the table and the claims, writes results.json and
+    figures."""
     start, runs, demo = time.time(), [], name == "demo"
     for s in range(seeds):
         c = dataclasses.replace(cfg, seed=cfg.seed + s)
-        c = c if demo else dataclasses.replace(c, finetune_steps=EXPERIMENT_FINETUNE * cfg.finetune_steps)
+        if name not in ("demo", "convergence"):
+            c = dataclasses.replace(c, finetune_steps=EXPERIMENT_FINETUNE * cfg.finetune_steps)
         print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
         rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
         runs.append(rows)
@@ -1821,7 +1897,7 @@ def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", w
             if isinstance(v, (int, float, list)):
                 values = np.array([rows[key][metric] for rows in runs], float)
                 summary.setdefault(key, {})[metric] = (values.mean(0).tolist(), values.std(0).tolist())
-    claims = judge(experiment_claims(name, cfg), runs, cfg)
+    claims = judge(experiment_claims(name, cfg), runs, cfg, name)
     print_results(summary, seeds, cfg)
     print_claims(claims)
     folder = out if demo else os.path.join(out, name)
@@ -1841,35 +1917,31 @@ def records(table: dict) -> list:
     return [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
 
 
-def value(rows: dict, entry: tuple) -> float:
-    """rows[(task, fraction, arm)][metric], or its item `index` for a per-horizon metric."""
-    task, fraction, arm, metric, index = entry
-    v = rows[task, fraction, arm][metric]
-    return v if index is None else v[index]
-
-
-def judge(claims: list, runs: list, cfg: Config) -> list:
-    """Each claim (text or None, a, b): entry a beats entry b, decided on the paired differences over the runs
-    (one table per seed). With one seed there is no verdict, only which one is ahead."""
+def judge(claims: list, runs: list, cfg: Config, name: str) -> list:
+    """Each claim (a, b, paper): entry a beats entry b, decided on the paired differences over the runs (one
+    table per seed). With one seed there is no verdict, only which one is ahead."""
     out = []
-    for text, a, b in claims:
-        sign = -1 if a[3] in LOWER_IS_BETTER else 1
-        d = sign * np.array([value(rows, a) - value(rows, b) for rows in runs])
+    for a, b, paper in claims:
+        task, fa, arm_a, metric, k = a
+        values = [[rows[x[:3]][metric] if k is None else rows[x[:3]][metric][k] for rows in runs] for x in (a, b)]
+        d = (-1 if metric in LOWER_IS_BETTER else 1) * np.subtract(*values)
         se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
         if se is None:
             verdict = "ahead" if d.mean() > 0 else "behind"
         else:
             verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
-        if text is None:
-            (task, fa, arm_a, metric, index), (_, fb, arm_b, _, _) = a, b
-            what = f"{task} {METRIC_NAMES.get(metric, metric)}"
-            what += f" at +{index * cfg.keyframe_dt:.1f} s" if index else ""
-            if fa == fb:
-                text = f"{arm_a} beats {arm_b} on {what}" + (f" at {fa:.0%} labels" if fa else "")
-            else:
-                text = f"{arm_a} with {fa:.1%} of the labels beats {arm_b} with {fb:.0%} on {what}"
-        means = [float(np.mean([value(rows, x) for rows in runs])) for x in (a, b)]
-        out.append(dict(verdict=verdict, claim=text, a=means[0], b=means[1], diff=float(d.mean()), se=se, seeds=len(d)))
+        when = "" if k is None else f" at +{(k % (1 + cfg.future_frames)) * cfg.keyframe_dt:.1f} s"
+        when = f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps" if name == "convergence" else when
+        who = f"{arm_a} beats {b[2]}"
+        if fa != b[1]:
+            who = f"{arm_a} with {fa:.1%} of the labels beats {b[2]} with {b[1]:.0%}"
+        labels = f" at {fa:.0%} labels" if fa is not None and fa == b[1] else ""
+        claim = f"{who} on {task} {METRIC_NAMES.get(metric, metric)}{when}{labels}"
+        if task == "loss":
+            claim = "with the printed alpha = 2, gamma = 0.25 the pre-training loss keeps falling (first vs last step)"
+        (ma, sa), (mb, sb) = ((float(np.mean(v)), float(np.std(v))) for v in values)
+        numbers = dict(a=ma, a_std=sa, b=mb, b_std=sb, diff=float(d.mean()), se=se, seeds=len(d))
+        out.append(dict(verdict=verdict, claim=claim, **numbers, paper=paper))
     return out
 
 
@@ -1885,65 +1957,78 @@ def print_results(summary: dict, seeds: int, cfg: Config):
     """One line per entry and metric: the mean (+- std over seeds), per horizon for per-horizon metrics."""
     horizons = "".join(f"{f'+{k * cfg.keyframe_dt:.1f}s' if k else 'now':>14}" for k in range(1 + cfg.future_frames))
     print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s){'':>26}{horizons}")
-    for (task, fraction, arm), metrics in summary.items():
+    for (task, fraction, arm), metrics in sorted(summary.items(), key=lambda item: list(SHOWN).index(item[0][0])):
         for metric in [m for m in SHOWN[task] if m in metrics]:
-            mean, std = (np.atleast_1d(x) for x in metrics[metric])
+            mean, std = (np.ravel(x) for x in metrics[metric])  # a list over checkpoints (of lists) is shown flat
             cells = "".join(f"{m:>8.3f}" + (f"+-{s:.3f}" if seeds > 1 else " " * 6) for m, s in zip(mean, std))
             labels = "" if fraction is None else f"{fraction:.0%}"
             print(f"  {task:<10} {METRIC_NAMES.get(metric, metric):<18} {labels:>5} {arm:<22}{cells}")
 
 
+def results_table(folder: str):
+    """The README's table of results, made from every folder/NAME/results.json: one row per claim."""
+    print("| claim | the paper | the toy: a vs b, mean ± std | paired difference | verdict | run |")
+    print("|---|---|---|---|---|---|")
+    for path in sorted(glob.glob(os.path.join(folder, "*", "results.json"))):
+        res = json.load(open(path))
+        for c in res["claims"]:
+            toy = f"{c['a']:.3f} ± {c['a_std']:.3f} vs {c['b']:.3f} ± {c['b_std']:.3f}"
+            diff = f"{c['diff']:+.3f} ± {c['se'] or 0:.3f} ({c['seeds']} seeds)"
+            print(
+                f"| {c['claim']} | {c['paper'] or '—'} | {toy} | {diff} | **{c['verdict']}** | `{res['experiment']}` |"
+            )
+
+
 def demo_figures(cfg: Config, rows: dict, ev: dict, models: dict, folder: str, device):
     """The demo's checkpoint and figures, of the first held-out sample."""
     save_checkpoint(models["occupancy"], cfg, os.path.join(folder, "uniworld_pretrained.pt"))
-    first = {k: v[:1] for k, v in ev.items()}
+    first, pre = {k: v[:1] for k, v in ev.items()}, rows["occupancy", None, P4]
     prob = torch.sigmoid(predict(models["occupancy"], first, device)).numpy()[0]
-    thresholds = rows["occupancy", None, "4D pre-training"]["threshold"]
     save_figure(plot_cameras(ev["images"][0, -1], cfg), os.path.join(folder, "cameras.png"))
-    save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, thresholds), os.path.join(folder, "occupancy.png"))
-    losses = {"pre-training": {"4D pre-training": rows["occupancy", None, "4D pre-training"]["loss"]}}
-    losses.update({task: {f"{a}, {f:.0%}": r["loss"] for (t, f, a), r in rows.items() if t == task} for task in TASKS})
+    save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"]), os.path.join(folder, "occupancy.png"))
+    losses = {"pre-training": {P4: pre["loss"]}}
+    losses.update({t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS})
     save_figure(plot_losses(losses), os.path.join(folder, "losses.png"))
     detections = decode_boxes(predict(models["detection"], first, device), cfg)[0]
     save_figure(plot_detections(ev["semantic"][0], ev["boxes"][0], detections, cfg), os.path.join(folder, "bev.png"))
 
 
 def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
-    """Downstream mIoU and mAP per arm (against the label fraction when there are several), the pre-training
-    IoU per horizon, and the experiment's own panel: label smear, or the printed typo's loss."""
+    """One panel per headline metric, a line or a bar per arm: against the label fraction (label-efficiency) or
+    the fine-tuning steps (convergence), else a bar; and the pre-training IoU per horizon. Baselines are dashed."""
     import matplotlib.pyplot as plt
 
-    panels = [("semantic", "miou"), ("detection", "map"), ("occupancy", "iou" if name == "loss" else "iou_moving")]
-    panels += [("pre-training loss", "loss")] * (name == "loss")
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.8))
-    arms = list(dict.fromkeys(key[2] for key in summary))
-    for ax, (task, metric) in zip(axes, panels):
-        keys = [k for k in summary if k[0] == task and metric in summary[k]]
-        fractions = sorted({k[1] for k in keys if k[1] is not None})
-        for key in keys:
-            (mean, std), color = summary[key][metric], ARM_COLORS.get(key[2])
-            if task == "occupancy":  # over the horizons
-                style = dict(ls="--") if key[2] == "static world" else dict(marker="o", capsize=3)
-                ax.errorbar(np.arange(len(mean)) * cfg.keyframe_dt, mean, std, label=key[2], color=color, **style)
-                ax.set(xlabel="horizon (s)", xticks=np.arange(len(mean)) * cfg.keyframe_dt)
-            elif task == "pre-training loss":
-                ax.plot(np.arange(1, len(mean) + 1), mean, "r")
-                ax.axhline(0, color="k", lw=0.5)
-                ax.set(xlabel="step")
-            elif len(fractions) > 1 and key[1] == fractions[0]:  # against the label fraction, one line per arm
-                line = [summary[(task, x, key[2])][metric] for x in fractions]
-                ax.errorbar(fractions, *zip(*line), label=key[2], marker="o", capsize=3, color=color)
-                ax.set(xscale="log", xlabel="labelled scenes used")
-                ax.set_xticks(fractions, [f"{x:.1%}" for x in fractions], minor=False)
-                ax.minorticks_off()
-            elif len(fractions) <= 1:
-                ax.bar(arms.index(key[2]), mean, yerr=std, capsize=3, color=color, label=key[2])
+    panels = HEADLINE + (("occupancy", "iou" if name == "loss" else "iou_moving"),)
+    panels = [p for p in panels if any(k[0] == p[0] for k in summary)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 3.8), squeeze=False)
+    arms = list(dict.fromkeys(k[2] for k in summary))
+    for ax, (task, metric, *_) in zip(axes[0], panels):
+        for i, arm in enumerate(arms):
+            keys = [k for k in summary if k[0] == task and k[2] == arm]
+            if not keys:
+                continue
+            mean, std = (np.array([summary[k][metric][j] for k in keys]) for j in (0, 1))  # (fractions, ...)
+            mean, std = (mean[..., -1], std[..., -1]) if task == "motion" else (mean, std)  # at +1.5 s
+            style = dict(label=arm, color=ARM_COLORS.get(arm), ls="--" if keys[0][1] is None else "-")
+            if task == "occupancy":
+                ax.errorbar(np.arange(mean.shape[1]) * cfg.keyframe_dt, mean[0], std[0], marker="o", **style)
+                ax.set(xlabel="horizon (s)", xticks=np.arange(mean.shape[1]) * cfg.keyframe_dt)
+            elif keys[0][1] is None:  # a baseline
+                ax.axhline(mean[0], **style)
+            elif name == "convergence":
+                ax.errorbar(np.array(CHECKPOINTS) * cfg.finetune_steps, mean[0], std[0], marker="o", **style)
+                ax.set(xscale="log", xlabel="fine-tuning steps")
+            elif len(keys) > 1:
+                ax.errorbar([k[1] for k in keys], mean, std, marker="o", **style)
+                ax.set(xscale="log", xlabel="share of the labelled scenes")
+                ax.set_xticks([k[1] for k in keys], [f"{k[1]:.1%}" for k in keys], minor=False)
+            else:
+                ax.bar(i, mean[0], yerr=std[0], capsize=3, color=style["color"], label=arm)
                 ax.set_xticks([])
-        title = {"loss": f"pre-training loss, {TYPO}"}
-        ax.set(title=title.get(metric, f"{task} {METRIC_NAMES.get(metric, metric)} (held-out scenes)"), ylabel=metric)
-        if task != "pre-training loss":
-            ax.legend(fontsize=7)
-    fig.suptitle(f"{name}, {seeds} seed(s), mean and std")
+        at = f" at +{cfg.future_frames * cfg.keyframe_dt:.1f} s" if task == "motion" else ""
+        ax.set(title=f"{task} {METRIC_NAMES[metric]}{at}", ylabel=METRIC_NAMES[metric])
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{name}: held-out scenes, mean and std over {seeds} seed(s)")
     fig.tight_layout()
     return fig
 
@@ -1988,16 +2073,16 @@ def main(argv=None):
     add("--experiment", choices=[e for e in EXPERIMENTS if e != "demo"], help="one of the paper's experiments")
     add("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
     add("--bench", action="store_true", help="time rendering, training steps and the splat")
+    add("--table", metavar="DIR", help="print the README's results table from DIR/*/results.json")
     add("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
-    add("--seeds", type=int, default=3, help="seeds of an experiment: seed, seed + 1, ... (default 3)")
+    add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 3 or 5, see EXPERIMENTS)")
     add("--device", default="cpu", help="torch device: cpu (default) or cuda")
     add("--out", help="output folder (default runs/demo, runs/experiments)")
     add("--workers", type=int, default=2, help="processes that render scenes (default 2)")
     add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
-    cfg = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {}))
-    fields = {f.name for f in dataclasses.fields(Config)}
+    cfg, fields = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {})), Config.__annotations__
     for item in args.set:
         name, _, text = item.partition("=")
         if name not in fields:
@@ -2006,20 +2091,20 @@ def main(argv=None):
             cfg = dataclasses.replace(cfg, **{name: type(getattr(cfg, name))(json.loads(text))})
         except (ValueError, TypeError) as e:
             parser.error(f"--set {item}: {e}")
-    if args.seeds < 1 or args.workers < 0:
+    if (args.seeds is not None and args.seeds < 1) or args.workers < 0:
         parser.error("--seeds must be >= 1 and --workers >= 0")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
-    if args.demo:
-        run_experiment("demo", cfg, 1, args.out or "runs/demo", args.device, args.workers)
-    elif args.experiment:
-        seeds = 1 if args.quick else args.seeds
-        run_experiment(args.experiment, cfg, seeds, args.out or "runs/experiments", args.device, args.workers)
+    if args.demo or args.experiment:
+        name, folder = ("demo", "runs/demo") if args.demo else (args.experiment, "runs/experiments")
+        seeds = 1 if args.quick else args.seeds or EXPERIMENTS[name][3]
+        run_experiment(name, cfg, seeds, args.out or folder, args.device, args.workers)
     elif args.make_data:
         make_data_tiny(args.make_data, cfg)
-        print(f"wrote {args.make_data}/scenes.npz")
     elif args.bench:
         run_bench(cfg)
+    elif args.table:
+        results_table(args.table)
     else:
         parser.print_help()
 
