@@ -68,10 +68,10 @@ import torch.nn.functional as F
 # Semantic classes. Ids are stable: they index every label volume and table.
 CLASSES = ("empty", "road", "sidewalk", "terrain", "building", "vegetation", "vehicle")
 EMPTY, ROAD, SIDEWALK, TERRAIN, BUILDING, VEGETATION, VEHICLE = range(len(CLASSES))
-CLASS_COLORS = np.array(
-    [[1, 1, 1], [0.35, 0.35, 0.38], [0.72, 0.7, 0.66], [0.45, 0.62, 0.3], [0.8, 0.45, 0.3]]
-    + [[0.1, 0.5, 0.15], [0.15, 0.35, 0.9]]
-)  # one RGB row per class
+CLASS_COLORS = np.array(  # one RGB row per class
+    [[1, 1, 1], [0.35, 0.35, 0.38], [0.72, 0.7, 0.66], [0.45, 0.62, 0.3], [0.8, 0.45, 0.3], [0.1, 0.5, 0.15]]
+    + [[0.15, 0.35, 0.9]]
+)
 FEATURE_STRIDE = 4  # image pixels per feature-map cell along each axis: the image encoder's two stride-2 convolutions
 
 
@@ -140,12 +140,11 @@ class Config:
             ("camera_fov back_camera_fov", lambda v: 0 < v < 180, "in (0, 180) degrees"),
             ("label_fraction", lambda v: 0 < v <= 1, "in (0, 1]"),
             ("history_frames", lambda v: 0 <= v <= 2, "0, 1 or 2 (make_scene keeps the cars apart 2 s back)"),
-            ("keyframe_dt lidar_range lr", lambda v: v > 0, "> 0"),
+            ("keyframe_dt lidar_range lr keyframes_per_scene lidar_beams lidar_azimuths", lambda v: v > 0, "> 0"),
+            ("image_channels context_channels bev_width decoder_channels batch_size", lambda v: v > 0, "> 0"),
+            ("pretrain_scenes labelled_scenes eval_scenes", lambda v: v > 0, "> 0"),
             ("sweeps_between future_frames pretrain_steps finetune_steps", lambda v: v >= 0, ">= 0"),
             ("weight_decay focal_gamma", lambda v: v >= 0, ">= 0"),
-            ("keyframes_per_scene lidar_beams lidar_azimuths image_channels", lambda v: v >= 1, ">= 1"),
-            ("context_channels bev_width decoder_channels batch_size", lambda v: v >= 1, ">= 1"),
-            ("pretrain_scenes labelled_scenes eval_scenes", lambda v: v >= 1, ">= 1"),
         ]
         for names, legal, rule in rules:
             for name in names.split():
@@ -155,8 +154,7 @@ class Config:
     @property
     def grid_shape(self) -> tuple:
         """(D, H, W) = voxels along (z, y, x)."""
-        n = [round((self.pc_range[i + 3] - self.pc_range[i]) / self.voxel_size[i]) for i in range(3)]
-        return n[2], n[1], n[0]
+        return tuple(round((self.pc_range[i + 3] - self.pc_range[i]) / self.voxel_size[i]) for i in (2, 1, 0))
 
     @property
     def ground_layer(self) -> int:
@@ -166,8 +164,7 @@ class Config:
     @property
     def num_depth_bins(self) -> int:
         """Dd."""
-        d0, d1, ds = self.depth_bins
-        return round((d1 - d0) / ds)
+        return round((self.depth_bins[1] - self.depth_bins[0]) / self.depth_bins[2])
 
     @property
     def feature_size(self) -> tuple:
@@ -198,9 +195,7 @@ CAR_GAP = 2.0  # the least gap between two cars of one lane at any time the scen
 MAX_SPEED, STOPPED = 10.0, 0.2  # m/s of the fastest car; the share of cars in a driving lane that stand still
 STREET = (-70.0, 130.0)  # s range of a street, m: enough for every keyframe's grid and sensors
 FACADES = np.array([[0.80, 0.55, 0.40], [0.85, 0.80, 0.65], [0.60, 0.60, 0.65], [0.70, 0.35, 0.30], [0.90, 0.90, 0.85]])
-PAINTS = np.array(
-    [[0.85, 0.1, 0.1], [0.1, 0.3, 0.9], [0.95, 0.8, 0.1], [0.1, 0.7, 0.3], [0.9, 0.45, 0.1], [0.6, 0.2, 0.8]]
-)
+PAINTS = np.array([[0.85, 0.1, 0.1], [0.1, 0.3, 0.9], [0.95, 0.8, 0.1], [0.1, 0.7, 0.3], [0.9, 0.45, 0.1]])
 SKY = np.array([0.62, 0.76, 0.95])
 SUN = np.array([0.35, 0.25, 0.90]) / np.linalg.norm([0.35, 0.25, 0.90])
 
@@ -303,27 +298,17 @@ def make_scene(cfg: Config, seed: int) -> Scene:
                         add(s, l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, v)
     b, t = np.array(boxes, float), np.array(trees)
     s, l, size, yaw_to_road, speed, color, cls = b[:, 0], b[:, 1], b[:, 2:5], b[:, 5], b[:, 6], b[:, 7:10], b[:, 10]
-    yaw, origin = rng.uniform(-math.pi, math.pi), rng.uniform(-100, 100, 2)
-    return Scene(
-        road_origin=origin,
-        road_yaw=yaw,
-        box_center=np.column_stack([origin + rotate_yaw(np.stack([s, l], -1), yaw), size[:, 2] / 2]),
-        box_half=size / 2,
-        box_yaw=yaw + yaw_to_road,
-        box_velocity=rotate_yaw(np.stack([speed, np.zeros_like(speed)], -1), yaw),
-        box_color=np.clip(color, 0, 1),
-        box_class=cls.astype(int),
-        sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]),
-        sphere_radius=t[:, 2],
-        sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)),
-        ego_speed=ego_speed,
-        ego_lane=-(ego_index + 0.5) * width,
-        weave=(rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi)),
-        lanes=int(lanes),
-        lane_width=width,
-        road_edge=tuple(road_edge),
-        sidewalk_edge=tuple(sidewalk_edge),
-    )
+    yaw, origin = rng.uniform(-math.pi, math.pi), rng.uniform(-100, 100, 2)  # where the street lies in the world
+    centre = np.column_stack([origin + rotate_yaw(np.stack([s, l], -1), yaw), size[:, 2] / 2])  # on the ground
+    velocity = rotate_yaw(np.stack([speed, np.zeros_like(speed)], -1), yaw)
+    boxes = dict(box_center=centre, box_half=size / 2, box_yaw=yaw + yaw_to_road, box_velocity=velocity)
+    boxes.update(box_color=np.clip(color, 0, 1), box_class=cls.astype(int))
+    crowns = dict(sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]))
+    crowns.update(sphere_radius=t[:, 2], sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)))
+    weave = (rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi))
+    ego = dict(ego_speed=ego_speed, ego_lane=-(ego_index + 0.5) * width, weave=weave)
+    street = dict(lanes=int(lanes), lane_width=width, road_edge=tuple(road_edge), sidewalk_edge=tuple(sidewalk_edge))
+    return Scene(road_origin=origin, road_yaw=yaw, **boxes, **crowns, **ego, **street)
 
 
 def ego_pose(scene: Scene, t: float) -> np.ndarray:
@@ -425,9 +410,8 @@ def _hit_boxes(scene: Scene, t: float, origin, dirs, hit: dict):
     axis = enter[r, k].argmax(-1)  # the face the ray entered by
     n_loc = np.zeros((len(r), 3))
     n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
-    hit["s"][r] = s[r]
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
-    hit["cls"][r], hit["box"][r] = scene.box_class[near[k]], near[k]
+    hit["s"][r], hit["cls"][r], hit["box"][r] = s[r], scene.box_class[near[k]], near[k]
     p_loc = o_loc[k] + s[r, None] * d_hit
     hit["color"][r] = _box_texture(scene.box_color[near[k]], scene.box_class[near[k]], n_loc, p_loc, half[k])
 
@@ -449,8 +433,7 @@ def _hit_spheres(scene: Scene, origin, dirs, hit: dict):
     r = s < hit["s"]
     p = origin + s[r, None] * dirs[r]
     hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
-    hit["s"][r] = s[r]
-    hit["cls"][r], hit["box"][r] = VEGETATION, -1
+    hit["s"][r], hit["cls"][r], hit["box"][r] = s[r], VEGETATION, -1
     leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
     hit["color"][r] = scene.sphere_color[near][k[r]] * leaf[:, None]
 
@@ -460,8 +443,8 @@ def _box_texture(base, cls, n_loc, p_loc, half):
     col = base.copy()
     side = np.abs(n_loc[:, 2]) < 0.5
     along = np.where(np.abs(n_loc[:, 0]) > 0.5, p_loc[:, 1], p_loc[:, 0])
-    bld = side & (cls == BUILDING)
-    win = bld & ((p_loc[:, 2] + half[:, 2]) % 3.0 > 1.2) & ((along % 2.5) > 1.0) & (p_loc[:, 2] + half[:, 2] > 1.0)
+    up = p_loc[:, 2] + half[:, 2]  # height above the box's bottom
+    win = side & (cls == BUILDING) & (up % 3.0 > 1.2) & (along % 2.5 > 1.0) & (up > 1.0)
     col[win] = [0.25, 0.30, 0.40]
     car = side & (cls == VEHICLE)
     low = p_loc[:, 2] < 0.15 * half[:, 2]
@@ -475,9 +458,8 @@ def _ground_texture(scene, xy, cls):
     s, l = world_to_road(scene, xy)
     col = CLASS_COLORS[cls].copy()
     k = np.round(np.abs(l) / scene.lane_width)  # the nearest lane boundary: 0 the centre line, `lanes` the edge line
-    on_line = (np.abs(np.abs(l) - k * scene.lane_width) < 0.12) & (
-        (k < scene.lanes) & (s % 6.0 < 3.0) | (k == scene.lanes)
-    )
+    dashed = (k < scene.lanes) & (s % 6.0 < 3.0) | (k == scene.lanes)
+    on_line = (np.abs(np.abs(l) - k * scene.lane_width) < 0.12) & dashed
     marks = on_line | (np.abs(l) < 0.15)  # dashed between lanes, solid along the centre and the lanes' outer edge
     col[marks & (cls == ROAD)] = [0.92, 0.92, 0.85]
     tiles = (cls == SIDEWALK) & (((s % 1.5) < 0.08) | ((l % 1.5) < 0.08))
@@ -539,8 +521,12 @@ def lidar_sweep(scene: Scene, t: float, cfg: Config):
     return d_ego[ok] * dist[ok, None] + [0, 0, LIDAR_HEIGHT], cls[ok], box[ok]
 
 
-def render_cameras(scene: Scene, kf: int, cfg: Config) -> dict:
-    """The six cameras at keyframe kf (render_frame without the LiDAR)."""
+def render_frame(scene: Scene, kf: int, cfg: Config, lidar: bool = True) -> dict:
+    """Sensor data of keyframe kf: six shaded images, their depth maps, the
+    poses and, if `lidar`, a LiDAR sweep. Returns images (N, 3, Hi, Wi) float32
+    in [0, 1]; depth (N, Hi, Wi) metres along each camera's z axis (inf =
+    nothing hit); intrinsics (N, 3, 3); cam2ego (N, 4, 4); ego2world (4, 4);
+    lidar (P, 3) in the ego frame; lidar_labels (P,)."""
     t = kf * cfg.keyframe_dt
     pose = ego_pose(scene, t)
     intrinsics, cam2ego, _ = camera_rig(cfg)
@@ -560,21 +546,10 @@ def render_cameras(scene: Scene, kf: int, cfg: Config) -> dict:
         images.append(rgb.reshape(hgt, wid, 3).transpose(2, 0, 1))
         depth.append(z.reshape(hgt, wid))
     frame = dict(intrinsics=intrinsics.astype(np.float32), cam2ego=cam2ego.astype(np.float32), ego2world=pose)
-    return dict(
-        frame, images=np.clip(np.stack(images), 0, 1).astype(np.float32), depth=np.stack(depth).astype(np.float32)
-    )
-
-
-def render_frame(scene: Scene, kf: int, cfg: Config) -> dict:
-    """Sensor data of keyframe kf: six shaded images, depth maps, LiDAR, poses.
-
-    Returns images (N, 3, Hi, Wi) float32 in [0, 1]; depth (N, Hi, Wi) metres
-    along each camera's z axis (inf = nothing hit); intrinsics (N, 3, 3);
-    cam2ego (N, 4, 4); lidar (P, 3) ego frame; lidar_labels (P,); ego2world (4, 4).
-    """
-    frame = render_cameras(scene, kf, cfg)
-    lidar, frame["lidar_labels"], _ = lidar_sweep(scene, kf * cfg.keyframe_dt, cfg)
-    frame["lidar"] = lidar.astype(np.float32)
+    frame.update(images=np.clip(np.stack(images), 0, 1).astype(np.float32), depth=np.stack(depth).astype(np.float32))
+    if lidar:
+        points, frame["lidar_labels"], _ = lidar_sweep(scene, t, cfg)
+        frame["lidar"] = points.astype(np.float32)
     return frame
 
 
@@ -774,30 +749,32 @@ def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
     (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving (S, T, D, H, W)
     bool, boxes (S, MAX_BOXES, 9) NaN-padded, motion (S, T, H, W) int16."""
     scene, cache, out, h = make_scene(cfg, seed), {}, {}, cfg.history_frames
-    frames = {kf: render_cameras(scene, kf, cfg) for kf in range(-h, cfg.keyframes_per_scene)}  # the past ones too
+    frames = {kf: render_frame(scene, kf, cfg, lidar=False) for kf in range(-h, cfg.keyframes_per_scene)}  # past too
+    own_sweep = lambda kf: fuse_lidar(scene, kf, dataclasses.replace(cfg, move_cars=False), 1, cache=cache)
+    make = dict(  # every label, as a function of the keyframe
+        occupancy=lambda kf: occupancy_targets(scene, kf, cfg, cache),
+        semantic=lambda kf: semantic_targets(scene, kf, cfg).astype(np.int8),
+        moving=lambda kf: moving_masks(scene, kf, cfg),
+        motion=lambda kf: vehicle_footprints(scene, kf, cfg),
+        depth=lambda kf: depth_targets(own_sweep(kf), frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg),
+        boxes=lambda kf: pad_boxes(vehicle_boxes(scene, kf, cfg)),
+    )
     for kf in range(cfg.keyframes_per_scene):
         images = np.stack([frames[kf - j]["images"] for j in range(h, -1, -1)])  # (1 + h, N, 3, Hi, Wi), oldest first
         world2now = np.linalg.inv(frames[kf]["ego2world"])
         past2now = np.array([world2now @ frames[kf - j]["ego2world"] for j in range(h, 0, -1)]).reshape(h, 4, 4)
         sample = dict(images=np.round(images * 255).astype(np.uint8), past2now=past2now.astype(np.float32))
         sample.update(intrinsics=frames[kf]["intrinsics"], cam2ego=frames[kf]["cam2ego"], scene=seed, keyframe=kf)
-        if "occupancy" in labels:
-            sample["occupancy"] = occupancy_targets(scene, kf, cfg, cache)
-        if "semantic" in labels:
-            sample["semantic"] = semantic_targets(scene, kf, cfg).astype(np.int8)
-        if "moving" in labels:
-            sample["moving"] = moving_masks(scene, kf, cfg)
-        if "motion" in labels:
-            sample["motion"] = vehicle_footprints(scene, kf, cfg)
-        if "depth" in labels:  # the keyframe's own sweep
-            lidar = fuse_lidar(scene, kf, dataclasses.replace(cfg, move_cars=False), 1, cache=cache)
-            sample["depth"] = depth_targets(lidar, frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg)
-        if "boxes" in labels:
-            boxes = vehicle_boxes(scene, kf, cfg)[:MAX_BOXES]
-            sample["boxes"] = np.concatenate([boxes, np.full((MAX_BOXES - len(boxes), 9), np.nan)]).astype(np.float32)
+        sample.update({name: make[name](kf) for name in labels})
         for k, v in sample.items():
             out.setdefault(k, []).append(v)
     return {k: np.stack(v) for k, v in out.items()}
+
+
+def pad_boxes(boxes: np.ndarray) -> np.ndarray:
+    """(M, 9) -> (MAX_BOXES, 9) float32, NaN rows after the boxes (the first MAX_BOXES)."""
+    boxes = boxes[:MAX_BOXES].astype(np.float32)
+    return np.pad(boxes, ((0, MAX_BOXES - len(boxes)), (0, 0)), constant_values=np.nan)
 
 
 def build_dataset(cfg: Config, seeds, labels=LABELS, workers: int = 0) -> dict:
@@ -836,18 +813,11 @@ def write_atomic(path: str, write):
             os.remove(tmp)
 
 
-def write_json(path: str, obj):
-    write_atomic(path, lambda p: open(p, "w").write(json.dumps(obj, indent=1)))
-
-
 # data_tiny/: a few sequences saved with every array (its README.md lists them),
 # for the notebooks and tests. The suite regenerates it and compares.
 TINY_SEEDS = (7, 8)
-DATA_FIELDS = tuple(  # the Config fields the data depend on: grid, time, sensors and world
-    "pc_range voxel_size keyframe_dt sweeps_between fused_keyframes move_cars future_frames keyframes_per_scene "
-    "history_frames image_size camera_fov back_camera_fov lidar_beams lidar_elevation lidar_azimuths "
-    "lidar_range".split()
-)
+FIELDS = tuple(Config.__annotations__)
+DATA_FIELDS = FIELDS[: FIELDS.index("depth_bins")]  # the fields the data depend on: grid, time, sensors (and world)
 
 
 def make_data_tiny(path: str, cfg: Config | None = None):
@@ -855,10 +825,9 @@ def make_data_tiny(path: str, cfg: Config | None = None):
     cfg = cfg or Config()
     data = build_dataset(cfg, TINY_SEEDS)
     frames = [render_frame(make_scene(cfg, int(s)), int(kf), cfg) for s, kf in zip(data["scene"], data["keyframe"])]
-    data["depth"] = np.stack([f["depth"] for f in frames]).astype(np.float16)
-    data["ego2world"] = np.stack([f["ego2world"] for f in frames])
-    data["lidar"] = np.concatenate([f["lidar"] for f in frames])
-    data["lidar_labels"] = np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8)
+    data.update({k: np.stack([f[k] for f in frames]) for k in ("depth", "ego2world")})
+    data.update({k: np.concatenate([f[k] for f in frames]) for k in ("lidar", "lidar_labels")})
+    data["depth"], data["lidar_labels"] = data["depth"].astype(np.float16), data["lidar_labels"].astype(np.int8)
     data["lidar_count"] = np.array([len(f["lidar"]) for f in frames])
     data["config"] = json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS})
     write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
@@ -876,9 +845,8 @@ def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__fi
         raise FileNotFoundError(f"{file} does not exist: {fix}") from None
     except Exception as e:
         raise ValueError(f"{file} is not a readable .npz file ({e}): {fix}") from None
-    missing = set(LABELS + ("images", "depth", "lidar", "config")) - set(data)
-    if missing:
-        raise ValueError(f"{file} lacks the arrays {sorted(missing)}: {fix}")
+    if set(LABELS + INPUTS + ("depth", "lidar", "config")) - set(data):
+        raise ValueError(f"{file} lacks the arrays {sorted(set(LABELS + INPUTS) - set(data))}: {fix}")
     if json.loads(str(data["config"])) != json.loads(json.dumps({k: getattr(Config(), k) for k in DATA_FIELDS})):
         raise ValueError(f"{file} was made with other world, sensor or label settings than this Config's: {fix}")
     return data
@@ -920,10 +888,8 @@ def frustum_points(cfg: Config, intrinsics: torch.Tensor, cam2ego: torch.Tensor)
     and LSS implementations differ on where a cell sits too.)
     """
     if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape[-2:] != (4, 4) or intrinsics.shape[:-2] != cam2ego.shape[:-2]:
-        raise ValueError(
-            f"frustum_points expects intrinsics (..., N, 3, 3) and cam2ego (..., N, 4, 4) with the same "
-            f"leading shape; got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
-        )
+        got = f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
+        raise ValueError(f"frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; {got}")
     s, (h, w) = FEATURE_STRIDE, cfg.feature_size
     like = dict(device=intrinsics.device, dtype=intrinsics.dtype)
     depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins, **like) + 0.5) * cfg.depth_bins[2]  # (Dd,)
@@ -944,10 +910,8 @@ def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Te
     and simpler than the cumsum trick of the original LSS code.
     """
     if features.dim() != 3 or points.shape != (*features.shape[:2], 3):
-        raise ValueError(
-            f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; got features "
-            f"{tuple(features.shape)} and points {tuple(points.shape)}"
-        )
+        got = f"got features {tuple(features.shape)} and points {tuple(points.shape)}"
+        raise ValueError(f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; {got}")
     (B, _, C), (D, H, W) = features.shape, cfg.grid_shape
     lo, size = (torch.tensor(x, device=points.device, dtype=points.dtype) for x in (cfg.pc_range[:3], cfg.voxel_size))
     idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
@@ -1006,8 +970,7 @@ class ImageEncoder(nn.Module):
         c = cfg.image_channels
         trunk = [conv_bn(3, c // 2, 2), conv_bn(c // 2, c, 2), conv_bn(c, c), conv_bn(c, c, dilation=2)]
         self.trunk = nn.Sequential(*trunk, conv_bn(c, c, dilation=4))
-        self.head = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1)
-        self.num_bins = cfg.num_depth_bins
+        self.head, self.num_bins = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1), cfg.num_depth_bins
 
     def forward(self, x):
         out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
@@ -1050,9 +1013,7 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: Config):
         super().__init__()
-        self.cfg = cfg
-        self.image_encoder = ImageEncoder(cfg)
-        self.bev_encoder = BEVEncoder(cfg)
+        self.cfg, self.image_encoder, self.bev_encoder = cfg, ImageEncoder(cfg), BEVEncoder(cfg)
         # The BEV cells' (x, y) centres, scaled to [-1, 1], as two extra input channels: a fixed positional
         # encoding (BEVFormer learns one), so that the encoder can tell near from far and ahead from behind.
         _, H, W = cfg.grid_shape
@@ -1133,12 +1094,9 @@ class UniWorld(nn.Module):
         if task not in (None, *TASKS):
             raise ValueError(f"task = {task!r}: choose one of {TASKS} (or None for the pre-training model)")
         self.cfg, self.task = cfg, task
-        self.encoder = Encoder(cfg)
-        if task is None:
-            self.head = OccupancyDecoder(cfg)
-        else:
-            c = cfg.bev_channels
-            self.head = nn.Sequential(conv_bn(c, c), nn.Conv2d(c, head_channels(task, cfg), 1))
+        self.encoder, c = Encoder(cfg), cfg.bev_channels
+        head = lambda: nn.Sequential(conv_bn(c, c), nn.Conv2d(c, head_channels(task, cfg), 1))  # a task's head
+        self.head = OccupancyDecoder(cfg) if task is None else head()
         if task == "detection":
             nn.init.constant_(self.head[-1].bias[:1], -2.2)  # start the heatmap at p ~ 0.1 (CenterNet's prior)
 
@@ -1242,11 +1200,8 @@ def motion_targets(ids: np.ndarray):
     (B, H, W), the offsets (B, T, 2, H, W) in cells from every cell of a vehicle to its centre now (the mean of its
     cells now), and where those apply (B, T, H, W): the cells of the vehicles that are there now."""
     (B, T, H, W), (yy, xx) = ids.shape, np.mgrid[: ids.shape[2], : ids.shape[3]]
-    heat, offset, valid = (
-        np.zeros((B, H, W), np.float32),
-        np.zeros((B, T, 2, H, W), np.float32),
-        np.zeros(ids.shape, bool),
-    )
+    heat, valid = np.zeros((B, H, W), np.float32), np.zeros(ids.shape, bool)
+    offset = np.zeros((B, T, 2, H, W), np.float32)
     for b in range(B):
         for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
             cx, cy = xx[ids[b, 0] == i].mean(), yy[ids[b, 0] == i].mean()
@@ -1276,11 +1231,6 @@ def motion_loss(out: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
 # encoder: every weight under `encoder.`), drops the occupancy decoder, and
 # trains a fresh task head on few labelled scenes. Scratch runs are the same
 # loop with a freshly initialised encoder.
-
-
-def seed_everything(seed: int):
-    """The one place torch's randomness (weight init) is seeded; data use their own generators."""
-    torch.manual_seed(seed)
 
 
 def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="train", log_every=25, on_step=None):
@@ -1320,7 +1270,7 @@ def pretrain(cfg: Config, data: dict, device="cpu", steps=None, objective="4d", 
     loss. Returns the model and its loss history."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective = {objective!r}: choose one of {OBJECTIVES}")
-    seed_everything(cfg.seed)
+    torch.manual_seed(cfg.seed)  # weight init; scenes and batches draw from their own generators, seeded by cfg.seed
     model, device, T = UniWorld(cfg), torch.device(device), 1 if objective == "3d" else 1 + cfg.future_frames
     if init is not None:
         load_state(model.encoder, init, "encoder")
@@ -1342,7 +1292,7 @@ def finetune(cfg: Config, data: dict, task="semantic", init=None, device="cpu", 
     """Fine-tune on a downstream task from scratch (init None) or from a
     pre-trained encoder's state dict, `init`; on_step(step, model) is called
     after every step. Returns the model and its loss history."""
-    seed_everything(cfg.seed + 1)
+    torch.manual_seed(cfg.seed + 1)  # the heads' (and scratch encoders') init
     model, device = UniWorld(cfg, task), torch.device(device)
     if init is not None:
         load_state(model.encoder, init, "encoder")
@@ -1384,9 +1334,7 @@ def load_checkpoint(path: str, cfg: Config) -> UniWorld:
         raise ValueError(f"{path} is not a file torch.load can read ({type(e).__name__}: {e})") from None
     if not isinstance(ckpt, dict) or not {"config", "state"} <= set(ckpt):
         what = f"a dict with the keys {sorted(map(str, ckpt))[:5]}" if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(
-            f"{path} is not a checkpoint written by save_checkpoint (a dict with 'config' and 'state'): it holds {what}"
-        )
+        raise ValueError(f"{path} is not a checkpoint written by save_checkpoint (config and state): it holds {what}")
     model = UniWorld(cfg)
     load_state(model, ckpt["state"], f"pre-training ({path})")
     return model
@@ -1404,11 +1352,8 @@ def encoder_state(model: nn.Module) -> dict:
 def predict(model, data, device="cpu", batch_size=8):
     """Model outputs for every sample of `data`, concatenated on the CPU."""
     model.to(device).eval()
-    outs = []
-    for i in range(0, len(data["images"]), batch_size):
-        b = to_device(data, slice(i, i + batch_size), device)
-        outs.append(model(b).cpu())
-    return torch.cat(outs)
+    batches = (to_device(data, slice(i, i + batch_size), device) for i in range(0, len(data["images"]), batch_size))
+    return torch.cat([model(b).cpu() for b in batches])
 
 
 def iou(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -1467,13 +1412,11 @@ def match_boxes(preds: list, gts: list, threshold: float):
     distance) unmatched ground-truth box of its sample if it is closer than
     `threshold`. Returns is-TP flags and scores in that order, and the
     (prediction, ground truth) box pairs of the TPs."""
-    order = []  # (score, position in the flattened list of predictions, sample, index in the sample)
-    for i, ps in enumerate(preds):
-        for j, p in enumerate(ps):
-            order.append((p[9], len(order), i, j))
+    # (sample, index) grows with the position in the flattened list, so it breaks ties as the devkit's index does
+    order = sorted(((p[9], i, j) for i, ps in enumerate(preds) for j, p in enumerate(ps)), reverse=True)
     taken = [np.zeros(len(g), bool) for g in gts]
     tp, scores, pairs = [], [], []
-    for score, _, i, j in sorted(order, reverse=True):
+    for score, i, j in order:
         p, g = preds[i][j], gts[i]
         dist = np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])) if len(g) else np.array([np.inf])
         k = int(np.argmin(dist))
@@ -1591,9 +1534,8 @@ def fit_thresholds(model, data, device, samples=32) -> list:
     part = {k: v[:samples] for k, v in data.items()}
     prob = torch.sigmoid(predict(model, part, device)).numpy()
     grid = np.arange(0.05, 0.95, 0.05)
-    return [
-        float(max(grid, key=lambda th: iou(prob[:, k] > th, part["occupancy"][:, k]))) for k in range(prob.shape[1])
-    ]
+    best = lambda k: max(grid, key=lambda th: iou(prob[:, k] > th, part["occupancy"][:, k]))
+    return [float(best(k)) for k in range(prob.shape[1])]
 
 
 def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
@@ -1741,13 +1683,11 @@ METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="mo
 LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")
 SHOWN = dict(occupancy=("iou", "iou_moving"), semantic=("miou",), detection=("map", "nds", "mAVE"))
 SHOWN.update(motion=("iou", "vpq"), loss=("printed typo",))
-QUICK = dict(
-    pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1, keyframes_per_scene=2
-)
+QUICK = dict(pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1)
+QUICK.update(keyframes_per_scene=2)  # a tiny budget that runs every step in seconds; its numbers mean nothing
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
 CHECKPOINTS = (1, 3, 9, 27)  # --experiment convergence scores one fine-tuning run at these multiples of finetune_steps
 EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
-TYPO = dict(focal_alpha=2.0, focal_gamma=0.25)  # the paper's printed values, which Config refuses
 S, BL, P3, P4, DE = "scratch", "blind", "3D pre-training", "4D pre-training", "depth"  # the arms' names
 ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; Config overrides of the arm)
     S: ((), {}),
@@ -1757,9 +1697,7 @@ ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; 
     DE: (("depth",), {}),
     "depth, then 4D": (("depth", "4d"), {}),
     "4D, no history": (("4d",), dict(history_frames=0)),
-    "1 keyframe": (("3d",), dict(fused_keyframes=1)),
-    "3 keyframes": (("3d",), {}),
-    "5 keyframes": (("3d",), dict(fused_keyframes=5)),
+    **{f"{n} keyframe{'s' * (n > 1)}": (("3d",), dict(fused_keyframes=n)) for n in (1, 3, 5)},
     "3, moving cars moved": (("3d",), dict(move_cars=True)),
     "focal loss": (("4d",), {}),
     "plain BCE": (("4d",), dict(focal_alpha=0.5, focal_gamma=0.0)),  # = BCE / 2
@@ -1776,41 +1714,33 @@ EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), ta
 HEADLINE = (("semantic", "miou"), ("detection", "map"), ("motion", "iou", -1))  # -1: the last horizon, +1.5 s
 MOVING, HISTORY = (("occupancy", "iou_moving", -2), ("occupancy", "iou_moving", -1)), (("detection", "mAVE"),)
 MOTION = (("motion", "iou", -1), ("motion", "vpq"))
-PAPER = dict(
-    helps="BEVFormer mAP 0.416 -> 0.432 (Table 2); BEVerse future IoU 38.7 -> 40.5, VPQ 33.3 -> 35.0 (Table 1)",
-    motion="BEVerse future IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, 3D -> 4D pre-training (Table 1)",
-    labels="UniWorld-3D with 75% of the labels matches BEVFormer with all of them (Fig. 4)",
-    dd3d="DETR3D: DD3D depth pre-training 0.412 mAP, DD3D + UniWorld-3D 0.431 (Table 3)",
-    curve="Occ-BEV: +4 NDS after the first epoch, and still ahead after 24 (Fig. 3)",
-)
+# the paper's numbers for the claims
+HELPS = "BEVFormer mAP 0.416 -> 0.432 (Table 2); BEVerse future IoU 38.7 -> 40.5, VPQ 33.3 -> 35.0 (Table 1)"
+MOTION_4D = "BEVerse future IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, 3D -> 4D pre-training (Table 1)"
+LABELS_75 = "UniWorld-3D with 75% of the labels matches BEVFormer with all of them (Fig. 4)"
+DD3D = "DETR3D: DD3D depth pre-training 0.412 mAP, DD3D + UniWorld-3D 0.431 (Table 3)"
+CURVE = "Occ-BEV: +4 NDS after the first epoch, and still ahead after 24 (Fig. 3)"
+SEEING = [(S, BL, HEADLINE, ""), (P4, BL, HEADLINE, "")]  # what a score owes to seeing, above the layout prior
 CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, or (arm, label fraction)
-    "demo": [
-        (P4, S, HEADLINE + MOTION[1:], PAPER["helps"]),
-        (S, BL, HEADLINE, ""),
-        (P4, BL, HEADLINE, ""),
-        (P4, "static world", MOVING, ""),
-    ],
-    "label-efficiency": [((arm, 0.5), (S, 1.0), HEADLINE, PAPER["labels"]) for arm in (P3, P4)]
-    + [((P4, x), (S, x), HEADLINE, PAPER["helps"]) for x in FRACTIONS]
-    + [(P4, P3, MOTION, PAPER["motion"])],
+    "demo": [(P4, S, HEADLINE + MOTION[1:], HELPS), *SEEING, (P4, "static world", MOVING, "")],
+    "label-efficiency": [((arm, 0.5), (S, 1.0), HEADLINE, LABELS_75) for arm in (P3, P4)]
+    + [((P4, x), (S, x), HEADLINE, HELPS) for x in FRACTIONS]
+    + [(P4, P3, MOTION, MOTION_4D)],
     "3d-vs-4d": [
-        (P4, P3, MOVING[1:] + MOTION, PAPER["motion"]),
+        (P4, P3, MOVING[1:] + MOTION, MOTION_4D),
         (P3, P4, HEADLINE[1:2], "mAP 0.438 (3D), 0.432 (4D)"),
         (P4, "static world", MOVING, ""),
         (P4, "4D, no history", MOVING[1:] + HISTORY + MOTION, ""),
-        (P4, S, HEADLINE, PAPER["helps"]),
-        (S, BL, HEADLINE, ""),
-        (P4, BL, HEADLINE, ""),
+        (P4, S, HEADLINE, HELPS),
+        *SEEING,
     ],
     "depth": [
-        ("depth, then 4D", DE, HEADLINE, PAPER["dd3d"]),
-        (P4, DE, HEADLINE, PAPER["dd3d"]),
-        (P3, DE, HEADLINE, PAPER["dd3d"]),
+        ("depth, then 4D", DE, HEADLINE, DD3D),
+        (P4, DE, HEADLINE, DD3D),
+        (P3, DE, HEADLINE, DD3D),
         (DE, S, HEADLINE, ""),
     ],
-    "convergence": [
-        (arm, S, [(t, m, k) for t, m in HEADLINE[:2] for k in (0, -1)], PAPER["curve"]) for arm in (P4, DE)
-    ],
+    "convergence": [(arm, S, [(t, m, k) for t, m in HEADLINE[:2] for k in (0, -1)], CURVE) for arm in (P4, DE)],
     "fusion-frames": [
         ("3 keyframes", "1 keyframe", HEADLINE, "mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
         ("3 keyframes", "5 keyframes", HEADLINE, "mAP 0.438 (3 keyframes), 0.429 (5) (Table 5)"),
@@ -1853,11 +1783,9 @@ def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: 
     rows["motion", None, "oracle"] = motion_metrics(oracle, truth)
     for arm in arms:  # pre-training, each objective in turn, for the same total number of steps
         (objectives, overrides), pool = ARMS[arm], pools.get(label_config(arm))
+        c, steps = dataclasses.replace(cfg, **overrides), cfg.pretrain_steps // max(len(objectives), 1)
         for objective in objectives:
-            c = dataclasses.replace(cfg, **overrides)
-            model, loss = pretrain(
-                c, pool, device, cfg.pretrain_steps // len(objectives), objective, states.get(arm), log_every=log_every
-            )
+            model, loss = pretrain(c, pool, device, steps, objective, states.get(arm), log_every=log_every)
             states[arm] = encoder_state(model)
         if objectives[-1:] in (("3d",), ("4d",)):
             scores, _, thresholds = evaluate_pretraining(model, pool, ev, device, objectives[-1])
@@ -1865,7 +1793,7 @@ def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: 
             rows.update({("occupancy", None, baseline): m for baseline, m in scores.items()})
             models["occupancy"] = model
     if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
-        typo = lambda x, y: focal_loss(x, y, TYPO["focal_alpha"], TYPO["focal_gamma"])
+        typo = lambda x, y: focal_loss(x, y, 2.0, 0.25)  # the paper's printed alpha and gamma, which Config refuses
         loss = pretrain(cfg, pools[()], device, max(cfg.pretrain_steps // 5, 2), loss=typo, log_every=0)[1]
         for step, i in (("first step", 0), ("last step", -1)):
             rows["loss", None, step] = {"printed typo": loss[i], "curve": loss}
@@ -1885,9 +1813,8 @@ def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", w
     figures."""
     start, runs, demo = time.time(), [], name == "demo"
     for s in range(seeds):
-        c = dataclasses.replace(cfg, seed=cfg.seed + s)
-        if name not in ("demo", "convergence"):
-            c = dataclasses.replace(c, finetune_steps=EXPERIMENT_FINETUNE * cfg.finetune_steps)
+        steps = cfg.finetune_steps * (1 if name in ("demo", "convergence") else EXPERIMENT_FINETUNE)
+        c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=steps)
         print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
         rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
         runs.append(rows)
@@ -1907,7 +1834,7 @@ def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", w
         save_figure(plot_experiment(name, summary, seeds, cfg), os.path.join(folder, f"{name}.png"))
     res = dict(experiment=name, seeds=seeds, seconds=round(time.time() - start, 1), config=dataclasses.asdict(cfg))
     res.update(claims=claims, summary=records(summary), runs=[records(rows) for rows in runs])
-    write_json(os.path.join(folder, "results.json"), res)
+    write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
     print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
 
@@ -1974,9 +1901,8 @@ def results_table(folder: str):
         for c in res["claims"]:
             toy = f"{c['a']:.3f} ± {c['a_std']:.3f} vs {c['b']:.3f} ± {c['b_std']:.3f}"
             diff = f"{c['diff']:+.3f} ± {c['se'] or 0:.3f} ({c['seeds']} seeds)"
-            print(
-                f"| {c['claim']} | {c['paper'] or '—'} | {toy} | {diff} | **{c['verdict']}** | `{res['experiment']}` |"
-            )
+            verdict = f"**{c['verdict']}** | `{res['experiment']}`"
+            print(f"| {c['claim']} | {c['paper'] or '—'} | {toy} | {diff} | {verdict} |")
 
 
 def demo_figures(cfg: Config, rows: dict, ev: dict, models: dict, folder: str, device):
@@ -2044,20 +1970,15 @@ def run_bench(cfg: Config):
     """The speed of what sets the demo's time, as medians of repeats."""
 
     ms = lambda fn: 1000 * float(np.median(timeit.repeat(fn, number=1, repeat=10)[1:]))  # the first one warms up
-
-    scene, keyframes = make_scene(cfg, 0), iter(range(1000))
+    adamw = lambda model: torch.optim.AdamW(model.parameters(), fused=True)
+    step = lambda model, b: functools.partial(training_step, model, adamw(model), b)
+    scene, keyframes, data = make_scene(cfg, 0), iter(range(1000)), scene_samples(cfg, 1, ("occupancy",))
     t_render = ms(lambda: render_frame(scene, next(keyframes) % 8, cfg))
     print(f"render one keyframe (6 images {cfg.image_size} and a LiDAR sweep): {t_render:.1f} ms (target: <= 100 ms)")
-    data = scene_samples(cfg, 1, ("occupancy",))
     print("one pre-training step (forward, backward, AdamW), ms:       temporal  single-frame")
     for batch_size in (cfg.batch_size, 4):
         b = to_device(data, list(range(batch_size)), "cpu", INPUTS + ("occupancy",))
-        times = []
-        for c in (cfg, dataclasses.replace(cfg, history_frames=0)):
-            model = UniWorld(c)
-            times.append(
-                ms(functools.partial(training_step, model, torch.optim.AdamW(model.parameters(), fused=True), b))
-            )
+        times = [ms(step(UniWorld(dataclasses.replace(cfg, history_frames=h)), b)) for h in (cfg.history_frames, 0)]
         target = " (target: <= 100 ms)" if batch_size == 4 else ""
         print(f"  batch {batch_size}{'':>50}{times[0]:8.1f}{times[1]:14.1f}{target}")
     points = frustum_points(cfg, b["intrinsics"], b["cam2ego"]).reshape(4, -1, 3)
@@ -2082,7 +2003,7 @@ def main(argv=None):
     add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
-    cfg, fields = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {})), Config.__annotations__
+    cfg, fields = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {})), FIELDS
     for item in args.set:
         name, _, text = item.partition("=")
         if name not in fields:
