@@ -581,7 +581,7 @@ def test_frames_1_supervises_only_the_current_frame():
     seen = []
     data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy",))
     uw.pretrain(
-        CFG, data, steps=1, frames=1, loss=lambda x, y: seen.append((x.shape, y.shape)) or x.mean(), log_every=0
+        CFG, data, steps=1, objective="3d", loss=lambda x, y: seen.append((x.shape, y.shape)) or x.mean(), log_every=0
     )
     assert seen == [(torch.Size([2, 1, *CFG.grid_shape]), torch.Size([2, 1, *CFG.grid_shape]))]
 
@@ -618,7 +618,7 @@ def test_fit_thresholds_picks_the_best_iou_threshold_and_3d_is_held_still():
             scores[th] = (pred & occupancy[:, k]).sum() / (pred | occupancy[:, k]).sum()
         assert thresholds[k] == pytest.approx(max(scores, key=scores.get))
     # a 3D model (frames = 1) has no future: every horizon is scored with its current prediction
-    metrics, held, _ = uw.evaluate_pretraining(Fixed(logits), data, data, "cpu", frames=1)
+    metrics, held, _ = uw.evaluate_pretraining(Fixed(logits), data, data, "cpu", "3d")
     pred = prob[:, 0] > thresholds[0]
     for k in range(4):
         expected = (pred & occupancy[:, k]).sum() / (pred | occupancy[:, k]).sum()
@@ -750,13 +750,13 @@ def test_samples_carry_the_past_keyframes_and_past2now_from_the_poses():
     assert data["images"].shape == (2, 3, 6, 3, *cfg.image_size) and data["past2now"].shape == (2, 2, 4, 4)
     for kf in range(2):
         for j, past in enumerate((kf - 2, kf - 1)):  # oldest first, then the current keyframe last
-            frame = uw.render_cameras(scene, past, cfg)
+            frame = uw.render_frame(scene, past, cfg, lidar=False)
             np.testing.assert_array_equal(data["images"][kf, j], np.round(frame["images"] * 255).astype(np.uint8))
             # a point of the past ego frame, through the world, into the ego frame of kf
             p = np.array([3.0, -2.0, 1.0, 1.0])
             expected = np.linalg.inv(uw.ego_pose(scene, kf * 0.5)) @ (uw.ego_pose(scene, past * 0.5) @ p)
             np.testing.assert_allclose(data["past2now"][kf, j] @ p, expected, atol=1e-5)
-        current = uw.render_cameras(scene, kf, cfg)["images"]
+        current = uw.render_frame(scene, kf, cfg, lidar=False)["images"]
         np.testing.assert_array_equal(data["images"][kf, -1], np.round(current * 255).astype(np.uint8))
 
 
@@ -807,6 +807,127 @@ def test_cars_of_a_lane_never_overlap_nor_the_ego():
                 if np.isclose(lane, scene.ego_lane):
                     at = np.sort(np.append(at, scene.ego_speed * t))  # the ego is a car of its lane too
                 assert np.all(np.diff(at) >= uw.CAR_SIZE[0]), (seed, t, lane)
+
+
+def test_motion_labels_follow_a_hand_placed_car():
+    # a car driving at 6 m/s along +x from (5, -4): at horizon k its footprint is its box moved by 6 * 0.5 * k m
+    scene = one_box_scene(center=(5.0, -4.0, 0.8), half=(2.25, 0.95, 0.8), velocity=(6.0, 0.0), cls=uw.VEHICLE)
+    ids = uw.vehicle_footprints(scene, 0, CFG)
+    assert ids.shape == (1 + CFG.future_frames, 32, 32) and ids.dtype == np.int16
+    cells = uw.voxel_centers(CFG)[0, ..., :2]  # (H, W, 2) as (x, y)
+    for k in range(1 + CFG.future_frames):
+        x = 5.0 + 6.0 * CFG.keyframe_dt * k
+        inside = (cells[..., 0] >= x - 2.25) & (cells[..., 0] < x + 2.25) & (np.abs(cells[..., 1] + 4.0) < 0.95)
+        np.testing.assert_array_equal(ids[k], np.where(inside, 1, 0))  # id 1: box 0, the same at every horizon
+    assert ids[0].sum() == 4 * 2 and ids[3].sum() == 4 * 2  # 4.5 m x 1.9 m covers 4 x 2 cell centres
+
+
+def test_motion_metrics_match_cases_worked_out_by_hand():
+    true = np.zeros((1, 2, 4, 4), np.int16)
+    true[0, :, 0, :2] = 5  # one vehicle, two cells, in both frames
+    true[0, :, 3, :] = 7  # another, four cells
+    perfect = uw.motion_metrics(true, true)
+    assert perfect["iou"] == [1.0, 1.0] and perfect["vpq"] == pytest.approx(1.0)
+    empty = uw.motion_metrics(np.zeros_like(true), true)
+    assert empty["iou"] == [0.0, 0.0] and empty["vpq"] == 0.0
+    # the ids are arbitrary, but they must stay the same: vehicle 7 is predicted as 2, then as 3 in frame 1
+    pred = np.where(true == 5, 1, np.where(true == 7, 2, 0)).astype(np.int16)
+    pred[0, 1][true[0, 1] == 7] = 3
+    switched = uw.motion_metrics(pred, true)
+    # frame 0: two TPs (IoU 1); frame 1: vehicle 5 a TP, vehicle 7 an identity switch (1 FP + 1 FN)
+    assert switched["iou"] == [1.0, 1.0] and switched["vpq"] == pytest.approx(3 / (3 + 0.5 + 0.5))
+    # vehicle 7 predicted on 3 of its 4 cells (IoU 0.75 > 0.5: matched), vehicle 5 missed, one false vehicle
+    pred = np.where(true == 7, 9, 0).astype(np.int16)
+    pred[0, :, 3, 0] = 0
+    pred[0, :, 1, 1] = 4
+    partial = uw.motion_metrics(pred, true)
+    assert partial["iou"] == pytest.approx([3 / 7, 3 / 7])  # 3 + 1 predicted cells, 6 true ones, 3 in common
+    assert partial["vpq"] == pytest.approx(2 * 0.75 / (2 + 2 / 2 + 2 / 2))  # per frame 1 TP, 1 FP, 1 FN
+    with pytest.raises(ValueError, match="two"):
+        uw.motion_metrics(true[0], true[0])
+
+
+def test_motion_decoding_recovers_planted_instances():
+    scene = uw.make_scene(CFG, 2)
+    true = uw.vehicle_footprints(scene, 1, CFG)[None].astype(np.int64)  # (1, T, H, W)
+    present = np.isin(true, true[0, 0][true[0, 0] > 0])  # vehicles there now can be linked; later arrivals cannot
+    assert present.sum() > 20 and (true[~present] > 0).sum() < present.sum()
+    true = np.where(present, true, 0)
+    occupied, heat, offset, _ = uw.motion_targets(true)
+    T = true.shape[1]
+    out = torch.zeros(1, 3 * T + 1, 32, 32)
+    out[:, :T] = torch.where(torch.tensor(occupied), 10.0, -10.0)
+    out[:, T] = torch.logit(torch.tensor(heat * 0.98).clamp(1e-4, 0.98))
+    out[:, T + 1 :] = torch.tensor(offset).flatten(1, 2)
+    decoded = uw.decode_motion(out)
+    assert uw.motion_metrics(decoded, true) == {"iou": [1.0] * T, "vpq": pytest.approx(1.0)}
+
+
+def test_depth_targets_are_the_nearest_lidar_return_of_each_cell():
+    cfg = uw.Config(keyframes_per_scene=1)
+    scene = uw.make_scene(cfg, 3)
+    frame = uw.render_frame(scene, 0, cfg)
+    points = frame["lidar"].astype(float)
+    targets = uw.depth_targets(points, frame["intrinsics"], frame["cam2ego"], cfg)
+    assert targets.shape == (6, *cfg.feature_size) and targets.dtype == np.int8
+    agree, checked = 0, 0
+    for cam in range(6):
+        K, c2e = frame["intrinsics"][cam].astype(float), frame["cam2ego"][cam].astype(float)
+        nearest = {}  # a loop over the points: (row, column) of the feature cell -> the nearest return's depth
+        for p in points:
+            u, v, z = project(p, K, c2e)
+            i, j = math.floor((v + 0.5) / uw.FEATURE_STRIDE), math.floor((u + 0.5) / uw.FEATURE_STRIDE)
+            if z > 1e-3 and 0 <= i < targets.shape[1] and 0 <= j < targets.shape[2]:
+                nearest[i, j] = min(nearest.get((i, j), np.inf), z)
+                if nearest[i, j] == z and round(v) in range(36) and round(u) in range(64):  # and its pixel's depth
+                    checked += 1
+                    agree += abs(frame["depth"][cam, round(v), round(u)] - z) < 0.05 * z
+        expected = np.full(targets.shape[1:], -1)
+        for (i, j), z in nearest.items():
+            expected[i, j] = math.floor(z - 1.0) if 1.0 <= z < 25.0 else -1
+        np.testing.assert_array_equal(targets[cam], expected)
+    assert (targets >= 0).mean() > 0.3 and (targets < 0).any() and agree > 0.8 * checked
+    # a cell without a return contributes nothing to the loss
+    logits = torch.randn(2, cfg.num_depth_bins, 3, 3, generator=torch.Generator().manual_seed(0))
+    target = torch.full((2, 3, 3), -1)
+    target[0, 1, 2], target[1, 0, 0] = 4, 17
+    by_hand = -(torch.log_softmax(logits[0, :, 1, 2], 0)[4] + torch.log_softmax(logits[1, :, 0, 0], 0)[17]) / 2
+    torch.testing.assert_close(uw.depth_loss(logits, target), by_hand)
+    changed = logits.clone()
+    changed[:, :, 2, 2] += 5.0  # a cell without a return
+    torch.testing.assert_close(uw.depth_loss(changed, target), by_hand)
+
+
+def test_labels_with_moving_cars_moved_do_not_smear():
+    scene = empty_scene(
+        box_center=np.array([[0.0, -4.0, 0.8]]),
+        box_half=np.array([[2.25, 0.95, 0.8]]),
+        box_yaw=np.zeros(1),
+        box_velocity=np.array([[6.0, 0.0]]),
+        box_color=np.ones((1, 3)),
+        box_class=np.array([uw.VEHICLE]),
+    )
+    for move_cars, spread in ((False, (8.0, 10.6)), (True, (3.0, 4.5 + 1e-6))):
+        pts = uw.fuse_lidar(scene, 1, uw.Config(move_cars=move_cars), num_keyframes=3)
+        car = pts[(pts[:, 2] > 1e-3) & (pts[:, 1] < -2)]
+        assert spread[0] < np.ptp(car[:, 0]) <= spread[1], move_cars  # 6 m/s over 1 s, or the car's 4.5 m alone
+        if move_cars:  # every point lies on the car's box where it is at keyframe 1
+            assert np.all(np.abs(car[:, 0] - 6.0 * CFG.keyframe_dt) <= 2.25 + 1e-6)
+
+
+def test_pretraining_in_turn_starts_from_the_last_encoder_and_depth_trains_the_image_encoder():
+    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy", "lidar_depth"))
+    model, history = uw.pretrain(CFG, data, steps=3, objective="depth", log_every=0)
+    torch.manual_seed(CFG.seed)
+    fresh = uw.UniWorld(CFG)  # the weights pretrain started from
+    moved = [k for k, v in model.encoder.state_dict().items() if not torch.equal(v, fresh.encoder.state_dict()[k])]
+    assert moved and all(k.startswith("image_encoder.") for k in moved)  # the BEV encoder is not trained
+    assert len(history) == 3 and all(np.isfinite(history))
+    state = uw.encoder_state(model)
+    then = uw.pretrain(CFG, data, steps=0, objective="4d", init=state, log_every=0)[0]
+    assert all(torch.equal(v, state[k]) for k, v in uw.encoder_state(then).items())
+    with pytest.raises(ValueError, match="objective"):
+        uw.pretrain(CFG, data, steps=1, objective="5d")
 
 
 # ---- labels for evaluation, splits ----------------------------------------------
@@ -987,8 +1108,10 @@ def test_a_checkpoint_that_does_not_fit_names_the_mismatch(tmp_path):
     assert set(uw.load_checkpoint(path, small).state_dict()) == set(uw.UniWorld(small).state_dict())
     with pytest.raises(ValueError, match=r"mismatch for encoder\.image_encoder\.trunk\.0\.0\.weight: .*\[8, 3, 3, 3\]"):
         uw.load_checkpoint(path, CFG)
-    with pytest.raises(ValueError, match="missing"):
-        uw.finetune(CFG, {}, encoder_state={"nonsense": torch.zeros(1)})
+    with pytest.raises(
+        ValueError, match=r"encoder checkpoint does not fit(.|\n)*Unexpected key\(s\) in state_dict: \"nonsense\""
+    ):
+        uw.finetune(CFG, {}, init={"nonsense": torch.zeros(1)})
 
 
 def test_a_file_that_is_not_a_checkpoint_says_so(tmp_path):
@@ -1071,9 +1194,13 @@ def test_every_experiment_runs_quick(tmp_path, name):
     res = json.load(open(tmp_path / name / "results.json"))
     assert res["experiment"] == name and res["seeds"] == 1 and len(res["runs"]) == 1
     check_claims(res, out.stdout)
-    assert {r["arm"] for r in res["summary"] if r["task"] in uw.TASKS} == {arm for arm, *_ in uw.EXPERIMENTS[name][0]}
+    assert {r["arm"] for r in res["summary"] if r["task"] in uw.TASKS and r["fraction"]} == set(uw.EXPERIMENTS[name][0])
     assert all({"map", "nds", "mATE", "mAVE"} <= set(r) for r in res["summary"] if r["task"] == "detection")
     assert os.path.getsize(tmp_path / name / f"{name}.png") > 1000
+    table = run_cli("--table", str(tmp_path), cwd=tmp_path).stdout.splitlines()  # the README's table of the results
+    assert len(table) == 2 + len(res["claims"]) and all(
+        f"| {c['claim']} |" in line for c, line in zip(res["claims"], table[2:])
+    )
 
 
 def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path):
@@ -1082,7 +1209,9 @@ def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path
     assert out.returncode == 0, out.stderr
     res = json.load(open(tmp_path / "o" / "results.json"))
     assert res["config"]["seed"] == 3 and res["config"]["finetune_steps"] == 2
-    assert {len(r["loss"]) for r in res["runs"][0] if r["task"] in uw.TASKS} == {2}  # two fine-tuning steps each
+    assert {len(r["loss"]) for r in res["runs"][0] if r["task"] in uw.TASKS and r["fraction"]} == {
+        2
+    }  # two fine-tuning steps each
     assert run_cli("--make-data", "d", cwd=tmp_path).returncode == 0 and (tmp_path / "d" / "scenes.npz").exists()
     for args, message in [
         (("--demo", "--set", "no_such_field=3"), "no field 'no_such_field'"),

@@ -747,7 +747,8 @@ def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
     4, 4) from the ego frame of each past keyframe to that of kf, intrinsics
     (S, N, 3, 3), cam2ego (S, N, 4, 4), and the labels asked for: occupancy
     (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving (S, T, D, H, W)
-    bool, boxes (S, MAX_BOXES, 9) NaN-padded, motion (S, T, H, W) int16."""
+    bool, boxes (S, MAX_BOXES, 9) NaN-padded, motion (S, T, H, W) int16,
+    lidar_depth (S, N, h, w) int8 (see depth_targets)."""
     scene, cache, out, h = make_scene(cfg, seed), {}, {}, cfg.history_frames
     frames = {kf: render_frame(scene, kf, cfg, lidar=False) for kf in range(-h, cfg.keyframes_per_scene)}  # past too
     own_sweep = lambda kf: fuse_lidar(scene, kf, dataclasses.replace(cfg, move_cars=False), 1, cache=cache)
@@ -756,7 +757,7 @@ def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
         semantic=lambda kf: semantic_targets(scene, kf, cfg).astype(np.int8),
         moving=lambda kf: moving_masks(scene, kf, cfg),
         motion=lambda kf: vehicle_footprints(scene, kf, cfg),
-        depth=lambda kf: depth_targets(own_sweep(kf), frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg),
+        lidar_depth=lambda kf: depth_targets(own_sweep(kf), frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg),
         boxes=lambda kf: pad_boxes(vehicle_boxes(scene, kf, cfg)),
     )
     for kf in range(cfg.keyframes_per_scene):
@@ -845,8 +846,9 @@ def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__fi
         raise FileNotFoundError(f"{file} does not exist: {fix}") from None
     except Exception as e:
         raise ValueError(f"{file} is not a readable .npz file ({e}): {fix}") from None
-    if set(LABELS + INPUTS + ("depth", "lidar", "config")) - set(data):
-        raise ValueError(f"{file} lacks the arrays {sorted(set(LABELS + INPUTS) - set(data))}: {fix}")
+    missing = sorted(set(LABELS + INPUTS + ("depth", "lidar", "config")) - set(data))
+    if missing:
+        raise ValueError(f"{file} lacks the arrays {missing}: {fix}")
     if json.loads(str(data["config"])) != json.loads(json.dumps({k: getattr(Config(), k) for k in DATA_FIELDS})):
         raise ValueError(f"{file} was made with other world, sensor or label settings than this Config's: {fix}")
     return data
@@ -1225,6 +1227,12 @@ def motion_loss(out: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
     return seg + heatmap_focal_loss(out[:, T], heat) + reg
 
 
+def depth_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of depth logits (B*N, Dd, h, w) against the bins of the LiDAR returns (B*N, h, w), averaged
+    over the cells that have a return; a cell without one (-1) contributes nothing."""
+    return F.cross_entropy(logits, target.long(), ignore_index=-1)
+
+
 # ---- 8. Training ------------------------------------------------------------
 # Pre-training is label-free: images, poses and fused-LiDAR occupancy only.
 # Fine-tuning keeps the pre-trained encoder (image encoder, view transform, BEV
@@ -1275,13 +1283,13 @@ def pretrain(cfg: Config, data: dict, device="cpu", steps=None, objective="4d", 
     if init is not None:
         load_state(model.encoder, init, "encoder")
     loss = loss or (lambda x, y: focal_loss(x, y, cfg.focal_alpha, cfg.focal_gamma))
-    target = "depth" if objective == "depth" else "occupancy"
+    target = "lidar_depth" if objective == "depth" else "occupancy"
 
     def loss_fn(model, data, idx):
         batch = to_device(data, idx, device, INPUTS + (target,))
         if objective == "depth":  # the current keyframe's images, each on its own
             logits = model.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
-            return F.cross_entropy(logits, batch["depth"].flatten(0, 1).long(), ignore_index=-1)
+            return depth_loss(logits, batch["lidar_depth"].flatten(0, 1))
         return loss(model(batch)[:, :T], batch["occupancy"][:, :T])  # (B, T, D, H, W)
 
     steps = cfg.pretrain_steps if steps is None else steps
@@ -1771,7 +1779,7 @@ def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: 
     start, fractions = time.time(), fractions or (cfg.label_fraction,)
     lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes", "motion"), workers)
     ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
-    labels = ("occupancy",) + ("depth",) * any(DE in ARMS[arm][0] for arm in arms)
+    labels = ("occupancy",) + ("lidar_depth",) * any(DE in ARMS[arm][0] for arm in arms)
     label_config = lambda arm: tuple((k, v) for k, v in ARMS[arm][1].items() if k in ("fused_keyframes", "move_cars"))
     pools = {}  # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
     for key in {label_config(arm) for arm in arms if ARMS[arm][0]}:
