@@ -1099,8 +1099,8 @@ class UniWorld(nn.Module):
         self.encoder, c = Encoder(cfg), cfg.bev_channels
         head = lambda: nn.Sequential(conv_bn(c, c), nn.Conv2d(c, head_channels(task, cfg), 1))  # a task's head
         self.head = OccupancyDecoder(cfg) if task is None else head()
-        if task == "detection":
-            nn.init.constant_(self.head[-1].bias[:1], -2.2)  # start the heatmap at p ~ 0.1 (CenterNet's prior)
+        if task in ("detection", "motion"):  # start the heatmaps (and vehicle cells) at p ~ 0.1, CenterNet's prior
+            nn.init.constant_(self.head[-1].bias[: 1 if task == "detection" else 2 + cfg.future_frames], -2.2)
 
     def forward(self, batch: dict):
         """batch: the INPUTS of a sample (see Encoder) -> the head's output."""
@@ -1217,14 +1217,14 @@ def motion_targets(ids: np.ndarray):
 
 def motion_loss(out: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
     """BCE on vehicle occupancy per horizon (vehicle cells weigh 2, as FIERY's), the heatmap focal loss on the
-    centres now, L1 on the offsets; out (B, 3T + 1, H, W)."""
+    centres now, and L1 on the offsets, weighted 0.1; out (B, 3T + 1, H, W)."""
     T = ids.shape[1]
     occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
     pos = torch.tensor(2.0, device=out.device)
     seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
     pred = out[:, T + 1 :].unflatten(1, (T, 2)).permute(0, 1, 3, 4, 2)  # (B, T, H, W, 2)
     reg = F.l1_loss(pred[valid], offset.permute(0, 1, 3, 4, 2)[valid]) if valid.any() else 0.0
-    return seg + heatmap_focal_loss(out[:, T], heat) + reg
+    return seg + heatmap_focal_loss(out[:, T], heat) + 0.1 * reg  # offsets of up to ~10 cells: 0.1 keeps them in scale
 
 
 def depth_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
