@@ -1713,8 +1713,8 @@ ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; 
 EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), tasks, seeds by default)
     "demo": ((P4, S, BL), None, TASKS, 1),
     "label-efficiency": ((S, P3, P4), FRACTIONS, TASKS, 3),
-    "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 5),
-    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 5),
+    "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 3),
+    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 4),
     "convergence": ((S, DE, P4), None, ("semantic", "detection"), 3),
     "fusion-frames": ((S, "1 keyframe", "3 keyframes", "5 keyframes", "3, moving cars moved"), None, TASKS, 3),
     "loss": ((S, "focal loss", "plain BCE"), None, TASKS, 5),
