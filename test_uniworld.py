@@ -1213,6 +1213,9 @@ def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path
         2
     }  # two fine-tuning steps each
     assert run_cli("--make-data", "d", cwd=tmp_path).returncode == 0 and (tmp_path / "d" / "scenes.npz").exists()
+    # two seeds in a row: the second renders its scenes in worker processes forked after training (it once hung)
+    two = run_cli("--experiment", "loss", "--quick", "--seeds", "2", "--out", "e", cwd=tmp_path)
+    assert two.returncode == 0 and json.load(open(tmp_path / "e" / "loss" / "results.json"))["seeds"] == 2
     for args, message in [
         (("--demo", "--set", "no_such_field=3"), "no field 'no_such_field'"),
         (("--demo", "--set", "voxel_size=[0.7,1,0.5]"), "whole voxels"),

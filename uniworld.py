@@ -670,12 +670,12 @@ def moving_masks(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     occupied" would beat any forecast; with it, free space around the cars
     counts too, so a blurry or a stale forecast pays. The ground layer is left
     out: the road under a car is occupied whether or not the car is there."""
-    pose = ego_pose(scene, kf * cfg.keyframe_dt)
-    times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
+    pose, times = ego_pose(scene, kf * cfg.keyframe_dt), (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
     filled = [label_grid(scene, t, pose, cfg, moving_only=True) > 0 for t in times]  # T x (D, H, W)
     masks = np.stack([filled[0] | later for later in filled])  # (T, D, H, W): filled now, or at the horizon
-    r = MOVING_MARGIN  # a (2r + 1) x (2r + 1) max-pool over y and x widens every mask by r cells
-    masks = F.max_pool2d(torch.from_numpy(masks).float(), 2 * r + 1, 1, r).bool().numpy()
+    r = MOVING_MARGIN  # a (2r + 1) x (2r + 1) max-pool over y and x widens every mask by r cells (in NumPy: labels
+    padded = np.pad(masks, ((0, 0), (0, 0), (r, r), (r, r)))  # are made in forked workers, where torch may hang)
+    masks = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1), axis=(2, 3)).max((-2, -1))
     masks[:, cfg.ground_layer] = False
     return masks
 
@@ -700,9 +700,8 @@ def vehicle_footprints(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     1 + the index of the vehicle whose box covers each BEV cell centre at
     keyframes kf, ..., kf + F, all in the ego frame of kf; 0 = no vehicle. The
     ids follow each vehicle over time."""
-    pose = ego_pose(scene, kf * cfg.keyframe_dt)
+    pose, times = ego_pose(scene, kf * cfg.keyframe_dt), (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
     cells = voxel_centers(cfg)[cfg.ground_layer + 1] @ pose[:3, :3].T + pose[:3, 3]  # (H, W, 3) world, 0.5 m up
-    times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
     return np.stack([box_ids(scene, t, cells, scene.box_class == VEHICLE) for t in times]).astype(np.int16)
 
 
@@ -2026,7 +2025,7 @@ def main(argv=None):
         parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
     if args.demo or args.experiment:
         name, folder = ("demo", "runs/demo") if args.demo else (args.experiment, "runs/experiments")
-        seeds = 1 if args.quick else args.seeds or EXPERIMENTS[name][3]
+        seeds = args.seeds or (1 if args.quick else EXPERIMENTS[name][3])
         run_experiment(name, cfg, seeds, args.out or folder, args.device, args.workers)
     elif args.make_data:
         make_data_tiny(args.make_data, cfg)
