@@ -1868,8 +1868,8 @@ def judge(claims: list, runs: list, cfg: Config, name: str) -> list:
         when = f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps" if name == "convergence" else when
         who = f"{arm_a} beats {b[2]}"
         if fa != b[1]:
-            who = f"{arm_a} with {fa:.1%} of the labels beats {b[2]} with {b[1]:.0%}"
-        labels = f" at {fa:.0%} labels" if fa is not None and fa == b[1] else ""
+            who = f"{arm_a} with {fa * 100:g}% of the labels beats {b[2]} with {b[1] * 100:g}%"
+        labels = f" at {fa * 100:g}% labels" if fa is not None and fa == b[1] else ""
         claim = f"{who} on {task} {METRIC_NAMES.get(metric, metric)}{when}{labels}"
         if task == "loss":
             claim = "with the printed alpha = 2, gamma = 0.25 the pre-training loss keeps falling (first vs last step)"
