@@ -1693,7 +1693,7 @@ SHOWN.update(motion=("iou", "vpq"), loss=("printed typo",))
 QUICK = dict(pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1)
 QUICK.update(keyframes_per_scene=2)  # a tiny budget that runs every step in seconds; its numbers mean nothing
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
-CHECKPOINTS = (1, 3, 9, 27)  # --experiment convergence scores one fine-tuning run at these multiples of finetune_steps
+CHECKPOINTS = (1, 3, 9, 18)  # --experiment convergence scores one fine-tuning run at these multiples of finetune_steps
 EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
 S, BL, P3, P4, DE = "scratch", "blind", "3D pre-training", "4D pre-training", "depth"  # the arms' names
 ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; Config overrides of the arm)
@@ -1712,8 +1712,8 @@ ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; 
 EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), tasks, seeds by default)
     "demo": ((P4, S, BL), None, TASKS, 1),
     "label-efficiency": ((S, P3, P4), FRACTIONS, TASKS, 3),
-    "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 3),
-    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 4),
+    "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 5),
+    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 5),
     "convergence": ((S, DE, P4), None, ("semantic", "detection"), 3),
     "fusion-frames": ((S, "1 keyframe", "3 keyframes", "5 keyframes", "3, moving cars moved"), None, TASKS, 3),
     "loss": ((S, "focal loss", "plain BCE"), None, TASKS, 5),
