@@ -353,10 +353,8 @@ CULL_RADIUS = 45.0  # solids farther than this from the ego are skipped, m
 def _in_cone(origin, dirs, centers, radii):
     """Which bounding spheres (centers (J, 3), radii (J,)) the bundle of rays
     can reach: near enough, and inside the cone around the rays' mean direction."""
-    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    axis = unit.mean(0)
-    rel = centers - origin
-    dist = np.linalg.norm(rel, axis=1)
+    unit, rel = dirs / np.linalg.norm(dirs, axis=1, keepdims=True), centers - origin
+    axis, dist = unit.mean(0), np.linalg.norm(rel, axis=1)
     if np.linalg.norm(axis) < 0.5:  # rays all around: cull by distance only
         return dist < CULL_RADIUS + radii
     axis /= np.linalg.norm(axis)
@@ -510,9 +508,8 @@ def lidar_sweep(scene: Scene, t: float, cfg: Config):
     Returns points (P, 3) in the ego frame at t, their class ids (P,) and the
     index of the box each hit (P,), -1 for the ground and tree crowns.
     """
-    pose = ego_pose(scene, t)
+    pose, d_ego = ego_pose(scene, t), lidar_dirs(cfg)
     origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
-    d_ego = lidar_dirs(cfg)
     dist, cls, box = np.empty(len(d_ego)), np.empty(len(d_ego), int), np.empty(len(d_ego), int)
     for sector in np.array_split(np.arange(len(d_ego)).reshape(cfg.lidar_beams, -1), 8, axis=1):
         sector = sector.ravel()  # cast 45 degree sectors separately, so that culling works
@@ -527,9 +524,8 @@ def render_frame(scene: Scene, kf: int, cfg: Config, lidar: bool = True) -> dict
     in [0, 1]; depth (N, Hi, Wi) metres along each camera's z axis (inf =
     nothing hit); intrinsics (N, 3, 3); cam2ego (N, 4, 4); ego2world (4, 4);
     lidar (P, 3) in the ego frame; lidar_labels (P,)."""
-    t = kf * cfg.keyframe_dt
+    t, (intrinsics, cam2ego, _) = kf * cfg.keyframe_dt, camera_rig(cfg)
     pose = ego_pose(scene, t)
-    intrinsics, cam2ego, _ = camera_rig(cfg)
     hgt, wid = cfg.image_size
     v, u = np.meshgrid(np.arange(hgt), np.arange(wid), indexing="ij")
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
@@ -1579,7 +1575,10 @@ def evaluate(model: UniWorld, data: dict, device) -> dict:
 # metres, so a plot reads like the view from above the car. Every arm keeps
 # one colour in every figure.
 
-ARM_COLORS = {"scratch": "gray", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue", "static world": "k"}
+ARM_COLORS = {"scratch": "gray", "blind": "tab:brown", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue"}
+ARM_COLORS.update({"depth": "tab:green", "depth, then 4D": "tab:olive", "4D, no history": "tab:cyan"})
+BASELINES = {"static world": "k", "oracle": "tab:purple", "all occupied": "tab:pink"}  # drawn dashed
+ARM_COLORS.update(BASELINES)
 
 
 def show_bev(ax, image: np.ndarray, cfg: Config, title: str = "", **imshow):
@@ -1942,7 +1941,7 @@ def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
                 continue
             mean, std = (np.array([summary[k][metric][j] for k in keys]) for j in (0, 1))  # (fractions, ...)
             mean, std = (mean[..., -1], std[..., -1]) if task == "motion" else (mean, std)  # at +1.5 s
-            style = dict(label=arm, color=ARM_COLORS.get(arm), ls="--" if keys[0][1] is None else "-")
+            style = dict(label=arm, color=ARM_COLORS.get(arm), ls="--" if arm in BASELINES else "-")
             if task == "occupancy":
                 ax.errorbar(np.arange(mean.shape[1]) * cfg.keyframe_dt, mean[0], std[0], marker="o", **style)
                 ax.set(xlabel="horizon (s)", xticks=np.arange(mean.shape[1]) * cfg.keyframe_dt)
@@ -1955,6 +1954,7 @@ def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
                 ax.errorbar([k[1] for k in keys], mean, std, marker="o", **style)
                 ax.set(xscale="log", xlabel="share of the labelled scenes")
                 ax.set_xticks([k[1] for k in keys], [f"{k[1]:.1%}" for k in keys], minor=False)
+                ax.minorticks_off()
             else:
                 ax.bar(i, mean[0], yerr=std[0], capsize=3, color=style["color"], label=arm)
                 ax.set_xticks([])
