@@ -1750,9 +1750,9 @@ CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, 
     "fusion-frames": [
         ("3 keyframes", "1 keyframe", HEADLINE, "mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
         ("3 keyframes", "5 keyframes", HEADLINE, "mAP 0.438 (3 keyframes), 0.429 (5) (Table 5)"),
-        ("3, moving cars moved", "3 keyframes", HEADLINE, "mAP 0.438 -> 0.448 with labels (Table 7)"),
+        ("3, moving cars moved", "3 keyframes", HEADLINE, "mAP 0.438 -> 0.445 with labelled fusion (Table 7)"),
     ],
-    "loss": [("focal loss", "plain BCE", HEADLINE, ""), ("first step", "last step", (("loss", "printed typo"),), "")],
+    "loss": [("focal loss", "plain BCE", HEADLINE, ""), ("first step", "lowest", (("loss", "printed typo"),), "")],
 }
 
 
@@ -1801,8 +1801,8 @@ def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: 
     if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
         typo = lambda x, y: focal_loss(x, y, 2.0, 0.25)  # the paper's printed alpha and gamma, which Config refuses
         loss = pretrain(cfg, pools[()], device, max(cfg.pretrain_steps // 5, 2), loss=typo, log_every=0)[1]
-        for step, i in (("first step", 0), ("last step", -1)):
-            rows["loss", None, step] = {"printed typo": loss[i], "curve": loss}
+        for arm, value in (("first step", loss[0]), ("lowest", np.nanmin(loss))):  # it can run away to -inf, NaN
+            rows["loss", None, arm] = {"printed typo": float(value)}
     checkpoints = [n * cfg.finetune_steps for n in (CHECKPOINTS if name == "convergence" else (1,))]
     for arm, fraction, task in itertools.product(arms, fractions, tasks):  # fine-tuning, scored at each checkpoint
         c, part, scores = dataclasses.replace(cfg, **ARMS[arm][1]), subset(lab, fraction), []
@@ -1871,7 +1871,7 @@ def judge(claims: list, runs: list, cfg: Config, name: str) -> list:
         labels = f" at {fa * 100:g}% labels" if fa is not None and fa == b[1] else ""
         claim = f"{who} on {task} {METRIC_NAMES.get(metric, metric)}{when}{labels}"
         if task == "loss":
-            claim = "with the printed alpha = 2, gamma = 0.25 the pre-training loss keeps falling (first vs last step)"
+            claim = "with the printed alpha = 2, gamma = 0.25 the pre-training loss runs away (first step vs lowest)"
         (ma, sa), (mb, sb) = ((float(np.mean(v)), float(np.std(v))) for v in values)
         numbers = dict(a=ma, a_std=sa, b=mb, b_std=sb, diff=float(d.mean()), se=se, seeds=len(d))
         out.append(dict(verdict=verdict, claim=claim, **numbers, paper=paper))
