@@ -1081,10 +1081,11 @@ def head_channels(task: str, cfg: Config) -> int:
 
 
 class UniWorld(nn.Module):
-    """An encoder with a head: (images (B, N, 3, Hi, Wi), intrinsics (B, N, 3, 3),
-    cam2ego (B, N, 4, 4)) -> head(BEV). task None: the pre-training model, whose
-    head is the occupancy decoder, out (B, T, D, H, W) logits; otherwise a
-    downstream model with that task's head, out (B, head_channels, H, W)."""
+    """An encoder with a head: a batch dict of INPUTS (images (B, 1 + h, N, 3,
+    Hi, Wi), intrinsics (B, N, 3, 3), cam2ego (B, N, 4, 4), past2now (B, h, 4,
+    4), see Encoder) -> head(BEV). task None: the pre-training model, whose head
+    is the occupancy decoder, out (B, T, D, H, W) logits; otherwise a downstream
+    model with that task's head, out (B, head_channels, H, W)."""
 
     def __init__(self, cfg: Config, task: str | None = None):
         super().__init__()
