@@ -1486,7 +1486,10 @@ def detection_metrics(preds: list, gts: list) -> dict:
 def decode_motion(out: torch.Tensor, min_score: float = 0.3) -> np.ndarray:
     """Motion head output (B, 3T + 1, H, W) -> instance ids (B, T, H, W). The centres now are the 3x3 peaks of
     the heatmap above min_score; every cell with vehicle probability > 0.5 at a horizon goes to the centre
-    nearest to where its offset points; 0 where no centre was found."""
+    nearest to where its offset points; 0 where no centre was found. A vehicle that enters the grid later has no
+    centre now, so its cells join the nearest vehicle that is there: unlike FIERY, which finds instances at every
+    horizon, this decoding can only follow the vehicles seen now (perfect outputs score VPQ about 0.92, the
+    oracle about 0.96)."""
     T, (H, W) = (out.shape[1] - 1) // 3, out.shape[-2:]
     occupied = torch.sigmoid(out[:, :T]) > 0.5  # (B, T, H, W)
     score = torch.sigmoid(out[:, T])
