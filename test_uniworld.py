@@ -1139,7 +1139,7 @@ def check_claims(res, stdout):
     assert res["claims"]
     for c in res["claims"]:
         if c["se"] is None:  # one seed: only which one is ahead
-            assert c["verdict"] == ("ahead" if c["diff"] > 0 else "behind"), c
+            assert c["verdict"] == ("ahead" if c["diff"] > 0 else "behind" if c["diff"] < 0 else "level"), c
         else:
             expected = "holds" if c["diff"] > 2 * c["se"] else "fails" if c["diff"] < -2 * c["se"] else "tie"
             assert c["verdict"] == expected, c

@@ -1716,7 +1716,7 @@ EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), ta
     "demo": ((P4, S, BL), None, TASKS, 1),
     "label-efficiency": ((S, P3, P4), FRACTIONS, TASKS, 3),
     "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 5),
-    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 5),
+    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 4),  # 5 seeds took 15.4 min on a slow day
     "convergence": ((S, DE, P4), None, ("semantic", "detection"), 3),
     "fusion-frames": ((S, "1 keyframe", "3 keyframes", "5 keyframes", "3, moving cars moved"), None, TASKS, 3),
     "loss": ((S, "focal loss", "plain BCE"), None, TASKS, 5),
@@ -1864,7 +1864,7 @@ def judge(claims: list, runs: list, cfg: Config, name: str) -> list:
         d = (-1 if metric in LOWER_IS_BETTER else 1) * np.subtract(*values)
         se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
         if se is None:
-            verdict = "ahead" if d.mean() > 0 else "behind"
+            verdict = "ahead" if d.mean() > 0 else "behind" if d.mean() < 0 else "level"
         else:
             verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
         when = "" if k is None else f" at +{(k % (1 + cfg.future_frames)) * cfg.keyframe_dt:.1f} s"
@@ -1904,7 +1904,7 @@ def print_results(summary: dict, seeds: int, cfg: Config):
 
 def results_table(folder: str):
     """The README's table of results, made from every folder/NAME/results.json: one row per claim."""
-    print("| claim | the paper | the toy: a vs b, mean ± std | paired difference | verdict | run |")
+    print("| claim | the paper | the toy: a vs b, mean ± std | paired difference, mean ± s.e. | verdict | run |")
     print("|---|---|---|---|---|---|")
     for path in sorted(glob.glob(os.path.join(folder, "*", "results.json"))):
         res = json.load(open(path))
