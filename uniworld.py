@@ -708,10 +708,10 @@ def depth_targets(points: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarra
     s j + s - 1/2) (s = FEATURE_STRIDE, pixel centres at integers)."""
     (h, w), (d0, _, step) = cfg.feature_size, cfg.depth_bins
     out = np.full((len(intrinsics), h * w), np.inf)
-    for n, (K, c2e) in enumerate(zip(intrinsics, cam2ego)):
+    for n, (intr, c2e) in enumerate(zip(intrinsics, cam2ego)):
         p = (points - c2e[:3, 3]) @ c2e[:3, :3]  # (P, 3) in the camera frame: R^T (p - t)
         p = p[p[:, 2] > 1e-3]
-        u, v = (p @ K.T)[:, :2].T / p[:, 2]
+        u, v = (p @ intr.T)[:, :2].T / p[:, 2]
         j, i = np.floor((u + 0.5) / FEATURE_STRIDE).astype(int), np.floor((v + 0.5) / FEATURE_STRIDE).astype(int)
         inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
         np.minimum.at(out[n], i[inside] * w + j[inside], p[inside, 2])  # the nearest return of every cell
@@ -746,7 +746,7 @@ def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
     lidar_depth (S, N, h, w) int8 (see depth_targets)."""
     scene, cache, out, h = make_scene(cfg, seed), {}, {}, cfg.history_frames
     frames = {kf: render_frame(scene, kf, cfg, lidar=False) for kf in range(-h, cfg.keyframes_per_scene)}  # past too
-    own_sweep = lambda kf: fuse_lidar(scene, kf, dataclasses.replace(cfg, move_cars=False), 1, cache=cache)
+    own_sweep = lambda kf: fuse_lidar(scene, kf, cfg, 1, cache=cache)  # the keyframe's own sweep (nothing to move)
     make = dict(  # every label, as a function of the keyframe
         occupancy=lambda kf: occupancy_targets(scene, kf, cfg, cache),
         semantic=lambda kf: semantic_targets(scene, kf, cfg).astype(np.int8),
@@ -2007,18 +2007,18 @@ def main(argv=None):
     add("--bench", action="store_true", help="time rendering, training steps and the splat")
     add("--table", metavar="DIR", help="print the README's results table from DIR/*/results.json")
     add("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
-    add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 3 or 5, see EXPERIMENTS)")
+    add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 3 to 5, see EXPERIMENTS)")
     add("--device", default="cpu", help="torch device: cpu (default) or cuda")
     add("--out", help="output folder (default runs/demo, runs/experiments)")
     add("--workers", type=int, default=2, help="processes that render scenes (default 2)")
     add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
-    cfg, fields = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {})), FIELDS
+    cfg = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {}))
     for item in args.set:
         name, _, text = item.partition("=")
-        if name not in fields:
-            parser.error(f"--set {item}: Config has no field {name!r}; its fields are {', '.join(sorted(fields))}")
+        if name not in FIELDS:
+            parser.error(f"--set {item}: Config has no field {name!r}; its fields are {', '.join(sorted(FIELDS))}")
         try:
             cfg = dataclasses.replace(cfg, **{name: type(getattr(cfg, name))(json.loads(text))})
         except (ValueError, TypeError) as e:
@@ -2033,6 +2033,7 @@ def main(argv=None):
         run_experiment(name, cfg, seeds, args.out or folder, args.device, args.workers)
     elif args.make_data:
         make_data_tiny(args.make_data, cfg)
+        print(f"wrote {os.path.join(args.make_data, 'scenes.npz')}")
     elif args.bench:
         run_bench(cfg)
     elif args.table:
