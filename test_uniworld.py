@@ -134,6 +134,55 @@ def test_lidar_points_reproject_onto_rendered_depth():
     assert np.median(near[exact]) < 0.01 and np.mean(near[exact] < 0.05) > 0.8
 
 
+def test_rendered_depth_agrees_with_marching_along_each_ray():
+    # an independent ray caster: step along each pixel's ray in 1 cm of depth and stop at the first point inside a
+    # solid (below the ground, inside a yawed box at its place at that time, inside a sphere); no slab test, no
+    # culling cone. It must find the depth that render_frame drew, on a real street, in every camera.
+    scene, keyframe, step, far = uw.make_scene(CFG, 7), 3, 0.01, 40.0
+    frame, t = uw.render_frame(scene, keyframe, CFG), keyframe * CFG.keyframe_dt
+    centers, rng = uw.boxes_at(scene, t), np.random.default_rng(0)
+    bounds = np.concatenate([np.linalg.norm(scene.box_half, axis=1), scene.sphere_radius])
+    solids = np.concatenate([centers, scene.sphere_center])
+    s = np.arange(step, far, step)[:, None]  # (M, 1) depths along the camera z axis
+    ego = frame["ego2world"][:2, 3]
+    moving = np.nonzero(
+        (np.linalg.norm(scene.box_velocity, axis=1) > 0.5) & (np.linalg.norm(centers[:, :2] - ego, axis=1) < 25)
+    )[0]
+    found, drawn, on_cars = [], [], 0
+    for cam in range(6):
+        c2w = frame["ego2world"] @ frame["cam2ego"][cam].astype(float)
+        K, w2c = frame["intrinsics"][cam].astype(float), np.linalg.inv(c2w)
+        # random pixels, and the pixels where the moving cars' centres project, so that time matters too
+        pixels = list(zip(rng.integers(0, CFG.image_size[0], 60), rng.integers(0, CFG.image_size[1], 60)))
+        for x, y, z in centers[moving] @ w2c[:3, :3].T + w2c[:3, 3]:
+            u, v = (round(K[0, 0] * x / z + K[0, 2]), round(K[1, 1] * y / z + K[1, 2])) if z > 1 else (-1, -1)
+            if 0 <= v < CFG.image_size[0] and 0 <= u < CFG.image_size[1]:
+                pixels, on_cars = pixels + [(v, u)], on_cars + 1
+        for v, u in pixels:
+            d, o = c2w[:3, :3] @ np.linalg.inv(K) @ [u, v, 1.0], c2w[:3, 3]  # through the pixel's centre
+            rel = solids - o  # the solids whose bounding sphere the ray passes near
+            along = np.clip(rel @ d / (d @ d), 0, far)
+            gap = np.linalg.norm(rel - along[:, None] * d, axis=1)
+            near = np.nonzero(gap < bounds + 0.05)[0]
+            p = o + s * d  # (M, 3) points along the ray
+            inside = p[:, 2] < 0
+            for j in near[near < len(centers)]:
+                c, sn = math.cos(scene.box_yaw[j]), math.sin(scene.box_yaw[j])
+                q = p - centers[j]
+                local = np.stack([c * q[:, 0] + sn * q[:, 1], -sn * q[:, 0] + c * q[:, 1], q[:, 2]], 1)
+                inside |= (np.abs(local) < scene.box_half[j]).all(1)
+            for j in near[near >= len(centers)] - len(centers):
+                inside |= np.linalg.norm(p - scene.sphere_center[j], axis=1) < scene.sphere_radius[j]
+            found.append(s[inside.argmax(), 0] if inside.any() else np.inf)
+            drawn.append(frame["depth"][cam, v, u])
+    found, drawn = np.array(found), np.array(drawn)
+    seen = drawn < far - step
+    assert seen.sum() > 200 and (~seen).sum() > 10 and on_cars >= 8  # solids, sky and moving cars sampled
+    # the first sample inside lies at most one step beyond the surface
+    agree = np.where(seen, (found >= drawn - 1e-4) & (found <= drawn + step + 1e-4), found > far - 2 * step)
+    assert agree.all(), f"{(~agree).sum()} rays disagree: marched {found[~agree]}, rendered {drawn[~agree]}"
+
+
 def test_lidar_beams_span_the_requested_elevations():
     d = uw.lidar_dirs(CFG)
     assert d.shape == (CFG.lidar_beams * CFG.lidar_azimuths, 3)

@@ -904,7 +904,9 @@ def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Te
 
     Floor indexing on x and y; points outside the grid on any axis (z too) are
     dropped. Returns (B, C, H, W). One index_add_ over flattened cell ids: exact
-    and simpler than the cumsum trick of the original LSS code.
+    and simpler than the cumsum trick of the original LSS code. That code casts
+    with .long(), which rounds toward zero, so it also keeps the points up to one
+    cell below each lower bound, in the first cell; floor drops them.
     """
     if features.dim() != 3 or points.shape != (*features.shape[:2], 3):
         got = f"got features {tuple(features.shape)} and points {tuple(points.shape)}"
