@@ -64,6 +64,13 @@ def project(point_ego, K, cam2ego):
     return K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2], z
 
 
+def in_box_frame(points, center, yaw):
+    """World points (P, 3) in the frame of a box at center (3,) turned by yaw, the rotation written out."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    rel = points - center
+    return np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], -1)
+
+
 def test_camera_rig_matches_nuscenes_layout():
     K, cam2ego, names = uw.camera_rig(CFG)
     assert names == ["front", "front_right", "front_left", "back", "back_left", "back_right"]
@@ -157,7 +164,8 @@ def test_rendered_depth_agrees_with_marching_along_each_ray():
         for x, y, z in centers[moving] @ w2c[:3, :3].T + w2c[:3, 3]:
             u, v = (round(K[0, 0] * x / z + K[0, 2]), round(K[1, 1] * y / z + K[1, 2])) if z > 1 else (-1, -1)
             if 0 <= v < CFG.image_size[0] and 0 <= u < CFG.image_size[1]:
-                pixels, on_cars = pixels + [(v, u)], on_cars + 1
+                pixels.append((v, u))
+                on_cars += 1
         for v, u in pixels:
             d, o = c2w[:3, :3] @ np.linalg.inv(K) @ [u, v, 1.0], c2w[:3, 3]  # through the pixel's centre
             rel = solids - o  # the solids whose bounding sphere the ray passes near
@@ -167,10 +175,7 @@ def test_rendered_depth_agrees_with_marching_along_each_ray():
             p = o + s * d  # (M, 3) points along the ray
             inside = p[:, 2] < 0
             for j in near[near < len(centers)]:
-                c, sn = math.cos(scene.box_yaw[j]), math.sin(scene.box_yaw[j])
-                q = p - centers[j]
-                local = np.stack([c * q[:, 0] + sn * q[:, 1], -sn * q[:, 0] + c * q[:, 1], q[:, 2]], 1)
-                inside |= (np.abs(local) < scene.box_half[j]).all(1)
+                inside |= (np.abs(in_box_frame(p, centers[j], scene.box_yaw[j])) < scene.box_half[j]).all(1)
             for j in near[near >= len(centers)] - len(centers):
                 inside |= np.linalg.norm(p - scene.sphere_center[j], axis=1) < scene.sphere_radius[j]
             found.append(s[inside.argmax(), 0] if inside.any() else np.inf)
@@ -278,9 +283,7 @@ def test_ego_motion_compensation_aligns_static_points():
     b = world[labels == uw.BUILDING]
     dist = np.full(len(b), np.inf)
     for k in np.nonzero(scene.box_class == uw.BUILDING)[0]:
-        c, s = math.cos(scene.box_yaw[k]), math.sin(scene.box_yaw[k])
-        rel = b - scene.box_center[k]
-        loc = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], -1)
+        loc = in_box_frame(b, scene.box_center[k], scene.box_yaw[k])
         outside = np.linalg.norm(np.maximum(np.abs(loc) - scene.box_half[k], 0), axis=1)
         inside = np.max(np.abs(loc) - scene.box_half[k], axis=1)
         dist = np.minimum(dist, np.where(outside > 0, outside, np.abs(inside)))
