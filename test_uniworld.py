@@ -1057,6 +1057,49 @@ def test_iou_and_semantic_metrics_match_counting_by_hand():
     assert m["miou"] == pytest.approx(np.mean(list(m["per_class_iou"].values())))
 
 
+def test_miou_leaves_the_empty_class_out():
+    # one voxel of each class right, and one empty voxel called road: empty and road both score IoU 1/2
+    target = np.array([0, 0, 1, 2, 3, 4, 5, 6])
+    pred = np.array([0, 1, 1, 2, 3, 4, 5, 6])
+    m = uw.semantic_metrics(pred, target)
+    assert list(m["per_class_iou"]) == list(uw.CLASSES[1:])
+    assert m["per_class_iou"]["road"] == pytest.approx(0.5) and m["per_class_iou"]["vehicle"] == pytest.approx(1.0)
+    assert m["miou"] == pytest.approx((0.5 + 5 * 1.0) / 6)  # with empty averaged in it would be 6 / 7
+
+
+def test_heatmap_focal_loss_on_a_heatmap_worked_out_by_hand():
+    # every logit 0 (p = 1/2) on three cells: a centre (heat 1), a neighbour (heat 1/2) and a far cell (heat 0).
+    # centre: (1 - p)^2 log(1/p) = ln 2 / 4; neighbour: (1 - 1/2)^4 p^2 ln 2 = ln 2 / 64; far: p^2 ln 2 = ln 2 / 4
+    loss = uw.heatmap_focal_loss(torch.zeros(1, 1, 3), torch.tensor([[[1.0, 0.5, 0.0]]]))
+    assert loss.item() == pytest.approx(math.log(2) * (1 / 4 + 1 / 64 + 1 / 4))  # one centre: divided by 1
+    two = uw.heatmap_focal_loss(torch.zeros(1, 2, 2), torch.tensor([[[1.0, 0.0], [0.0, 1.0]]]))
+    assert two.item() == pytest.approx(math.log(2) * (2 / 4 + 2 / 4) / 2)  # normalised by the two centres
+
+
+def judge_paired(diffs, metric="miou"):
+    """uw.judge on the claim "A beats B", where A scores 0.5 + d and B 0.5 at each seed."""
+    a, b = ("semantic", 0.25, "A", metric, None), ("semantic", 0.25, "B", metric, None)
+    runs = [{a[:3]: {metric: 0.5 + d}, b[:3]: {metric: 0.5}} for d in diffs]
+    return uw.judge([(a, b, "")], runs, uw.Config(), "demo")[0]
+
+
+def test_judge_decides_at_two_standard_errors_of_the_paired_differences():
+    # d = 0.3, 0.1, 0.2: mean 0.2, std 0.1, s.e. 0.1 / sqrt(3) = 0.058: beyond 2 s.e. (0.115)
+    held = judge_paired([0.3, 0.1, 0.2])
+    assert held["verdict"] == "holds" and held["se"] == pytest.approx(0.1 / math.sqrt(3))
+    assert held["diff"] == pytest.approx(0.2)
+    # d = 0.2, 0.0, 0.1: mean 0.1, between 1 and 2 s.e. (0.058 and 0.115): a tie
+    assert judge_paired([0.2, 0.0, 0.1])["verdict"] == "tie"
+    assert judge_paired([-0.3, -0.1, -0.2])["verdict"] == "fails"
+    assert judge_paired([-0.2, 0.0, -0.1])["verdict"] == "tie"
+    # mAVE is an error in m/s: A with 0.2 m/s more than B is behind; the difference is stored better-is-positive
+    worse = judge_paired([0.3, 0.1, 0.2], metric="mAVE")
+    assert worse["verdict"] == "fails" and worse["diff"] == pytest.approx(-0.2)
+    one = judge_paired([0.1])  # one seed: no standard error, so no verdict, only which one is ahead
+    assert one["se"] is None and one["verdict"] == "ahead"
+    assert judge_paired([-0.1])["verdict"] == "behind" and judge_paired([0.0])["verdict"] == "level"
+
+
 def gt_boxes():
     boxes = np.full((2, uw.MAX_BOXES, 9), np.nan, np.float32)
     boxes[0, :3] = [
@@ -1124,12 +1167,34 @@ def test_heatmap_decoding_recovers_planted_peaks():
 
 
 def test_data_tiny_is_what_the_code_makes(tmp_path):
+    """data_tiny/ was made on one CPU and is checked on any other. Its integer and boolean arrays (the images and
+    every label) must be equal: each is decided by a comparison whose margin is far wider than the last bits of
+    floating point that differ between CPUs (the next test checks it for the occupancy). Its float arrays are
+    compared to well within their stored precision."""
     uw.make_data_tiny(str(tmp_path))
     fresh, committed = uw.load_data_tiny(str(tmp_path)), uw.load_data_tiny()
     assert sorted(fresh) == sorted(committed)
     for k in fresh:
-        assert np.array_equal(fresh[k], committed[k], equal_nan=fresh[k].dtype.kind == "f"), k
+        if fresh[k].dtype.kind == "f":  # depth is float16 (3 decimal digits); the rest float32 or float64
+            rtol, atol = (1e-3, 0) if fresh[k].dtype == np.float16 else (1e-6, 1e-5)
+            np.testing.assert_allclose(fresh[k], committed[k], rtol=rtol, atol=atol, equal_nan=True, err_msg=k)
+        else:
+            np.testing.assert_array_equal(fresh[k], committed[k], err_msg=k)
     assert os.path.getsize(os.path.join(HERE, "data_tiny", "scenes.npz")) < 10e6
+
+
+def test_no_fused_lidar_point_lies_on_a_voxel_boundary():
+    """Why the occupancy labels are the same on every CPU: a point within rounding error (~1e-14 m) of a voxel
+    boundary could land in either voxel. Every fused point of data_tiny's scenes keeps more than 1e-9 voxels away
+    from every boundary (beams along the ego axes, at exactly x = 0 or y = 0, did not)."""
+    for seed in uw.TINY_SEEDS:
+        scene, cache = uw.make_scene(CFG, seed), {}
+        for kf in range(CFG.keyframes_per_scene):
+            for k in range(1 + CFG.future_frames):
+                points = uw.fuse_lidar(scene, kf + k, CFG, ego_kf=kf, cache=cache)
+                f = (points - CFG.pc_range[:3]) / CFG.voxel_size  # in voxels; boundaries at the integers
+                near = np.all((f > -1) & (f < np.array(CFG.grid_shape[::-1]) + 1), 1)  # the grid and a voxel around
+                assert np.abs(f - np.round(f))[near].min() > 1e-9, (seed, kf, k)
 
 
 def test_a_missing_or_corrupt_data_tiny_says_how_to_regenerate(tmp_path):

@@ -497,7 +497,9 @@ LIDAR_HEIGHT = 1.8  # m, the LiDAR spins on the roof at ego (0, 0, 1.8)
 def lidar_dirs(cfg: Config) -> np.ndarray:
     """Unit beam directions (beams * azimuths, 3) in the ego frame."""
     el = np.radians(np.linspace(cfg.lidar_elevation[0], cfg.lidar_elevation[1], cfg.lidar_beams))
-    az = np.arange(cfg.lidar_azimuths) * (2 * math.pi / cfg.lidar_azimuths)
+    # half a step off the ego axes: a return at exactly x = 0 or y = 0 would lie on a voxel boundary, where the
+    # last bit of floating point (which differs between CPUs) picks its voxel
+    az = (np.arange(cfg.lidar_azimuths) + 0.5) * (2 * math.pi / cfg.lidar_azimuths)
     el, az = np.meshgrid(el, az, indexing="ij")
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
 
