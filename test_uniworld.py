@@ -2,6 +2,7 @@
 brute-force loops, formulas written out, and real runs of the command line."""
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -167,7 +168,7 @@ def test_rendered_depth_agrees_with_marching_along_each_ray():
                 pixels.append((v, u))
                 on_cars += 1
         for v, u in pixels:
-            d, o = c2w[:3, :3] @ np.linalg.inv(K) @ [u, v, 1.0], c2w[:3, 3]  # through the pixel's centre
+            d, o = (c2w[:3, :3] @ np.linalg.inv(K) @ [u, v, 1.0], c2w[:3, 3])  # through the pixel's centre
             rel = solids - o  # the solids whose bounding sphere the ray passes near
             along = np.clip(rel @ d / (d @ d), 0, far)
             gap = np.linalg.norm(rel - along[:, None] * d, axis=1)
@@ -591,7 +592,7 @@ def test_lift_splat_matches_a_loop_over_cameras_bins_and_cells():
             depth = 2.0 + (d + 0.5) * 2.0
             for i in range(h):
                 for j in range(w):
-                    u, v = uw.FEATURE_STRIDE * j + 1.5, uw.FEATURE_STRIDE * i + 1.5  # the cell's pixel centre
+                    u, v = (uw.FEATURE_STRIDE * j + 1.5, uw.FEATURE_STRIDE * i + 1.5)  # the cell's pixel centre
                     p = c2e[n, :3, :3] @ (np.linalg.inv(K[n]) @ [u, v, 1.0] * depth) + c2e[n, :3, 3]
                     ix, iy, iz = (math.floor((p[a] - cfg.pc_range[a]) / cfg.voxel_size[a]) for a in range(3))
                     if 0 <= ix < 32 and 0 <= iy < 32 and 0 <= iz < 8:
@@ -618,9 +619,10 @@ def test_channels_become_heights_as_c_prime_times_d():
 
 
 def test_pretraining_overfits_one_fixed_batch():
-    data = uw.scene_samples(CFG, 5, ("occupancy",))
+    cfg = dataclasses.replace(CFG, depth_weight=0.0, dynamic_weight=1.0)  # the focal loss of Eq. 1 alone
+    data = uw.scene_samples(cfg, 5, uw.pretraining_labels(cfg, "4d"))
     one = {k: v[:2] for k, v in data.items()}  # two samples, the batch size: every step sees the same batch
-    _, history = uw.pretrain(CFG, one, steps=100, log_every=0)
+    _, history = uw.pretrain(cfg, one, steps=100, log_every=0)
     # the best any constant probability can do on these targets, a grid search over p written out
     occ = torch.tensor(one["occupancy"])
     constant = min(
@@ -631,9 +633,14 @@ def test_pretraining_overfits_one_fixed_batch():
 
 def test_frames_1_supervises_only_the_current_frame():
     seen = []
-    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy",))
+    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, uw.pretraining_labels(CFG, "3d"))
     uw.pretrain(
-        CFG, data, steps=1, objective="3d", loss=lambda x, y: seen.append((x.shape, y.shape)) or x.mean(), log_every=0
+        CFG,
+        data,
+        steps=1,
+        objective="3d",
+        loss=lambda x, y, weight: seen.append((x.shape, y.shape)) or x.mean(),
+        log_every=0,
     )
     assert seen == [(torch.Size([2, 1, *CFG.grid_shape]), torch.Size([2, 1, *CFG.grid_shape]))]
 
@@ -649,18 +656,21 @@ class Fixed(torch.nn.Module):
         return self.logits[: len(batch["images"])]  # predict() asks in batches of 8 at most, here one batch
 
 
+def inputs_of(n):
+    """Placeholder model inputs for n samples, for tests with a stand-in model that ignores them."""
+    return dict(
+        images=np.zeros((n, 2, 6, 3, 36, 64), np.uint8),
+        intrinsics=np.zeros((n, 6, 3, 3), np.float32),
+        cam2ego=np.zeros((n, 6, 4, 4), np.float32),
+        past2now=np.zeros((n, 1, 4, 4), np.float32),
+    )
+
+
 def test_fit_thresholds_picks_the_best_iou_threshold_and_3d_is_held_still():
     rng = np.random.default_rng(0)
     occupancy = rng.random((4, 4, 8, 6, 6)) > 0.7
     logits = torch.tensor(np.where(occupancy, 1.0, -1.0) + rng.normal(0, 1.2, occupancy.shape), dtype=torch.float32)
-    data = dict(
-        images=np.zeros((4, 2, 6, 3, 36, 64), np.uint8),
-        intrinsics=np.zeros((4, 6, 3, 3), np.float32),
-        cam2ego=np.zeros((4, 6, 4, 4), np.float32),
-        past2now=np.zeros((4, 1, 4, 4), np.float32),
-        occupancy=occupancy,
-        moving=occupancy,
-    )
+    data = dict(inputs_of(4), occupancy=occupancy, moving=occupancy)
     thresholds = uw.fit_thresholds(Fixed(logits), data, "cpu")
     prob = torch.sigmoid(logits).numpy()
     for k in range(4):  # a loop over the same grid of thresholds, written out
@@ -669,12 +679,27 @@ def test_fit_thresholds_picks_the_best_iou_threshold_and_3d_is_held_still():
             pred = prob[:, k] > th
             scores[th] = (pred & occupancy[:, k]).sum() / (pred | occupancy[:, k]).sum()
         assert thresholds[k] == pytest.approx(max(scores, key=scores.get))
-    # a 3D model (frames = 1) has no future: every horizon is scored with its current prediction
-    metrics, held, _ = uw.evaluate_pretraining(Fixed(logits), data, data, "cpu", "3d")
+    # a 3D model (frames = 1) has no future: every horizon is scored with its current prediction, held still
+    metrics, _, _ = uw.evaluate_pretraining(Fixed(logits), data, data, "cpu", "3d")
+    assert "forecast" not in metrics
     pred = prob[:, 0] > thresholds[0]
     for k in range(4):
         expected = (pred & occupancy[:, k]).sum() / (pred | occupancy[:, k]).sum()
-        assert metrics["model"]["iou"][k] == pytest.approx(expected) and np.array_equal(held[:, k], prob[:, 0])
+        assert metrics["held still"]["iou"][k] == pytest.approx(expected)
+
+
+def test_a_forecast_and_its_own_present_held_still_on_a_hand_made_case():
+    # a row of four voxels: a car fills the first two now and moves one voxel on by +0.5 s
+    occupancy = np.array([[1, 1, 0, 0], [0, 1, 1, 0]], bool)[None, :, None, None]  # (S, T, D, H, W) = (1, 2, 1, 1, 4)
+    prob = np.array([[0.93, 0.83, 0.12, 0.07], [0.07, 0.88, 0.91, 0.12]])[None, :, None, None]  # it sees and moves
+    logits = torch.logit(torch.tensor(prob, dtype=torch.float32))
+    data = dict(inputs_of(1), occupancy=occupancy, moving=np.ones_like(occupancy))
+    metrics, _, thresholds = uw.evaluate_pretraining(Fixed(logits), data, data, "cpu", "4d")
+    assert 0.12 < thresholds[0] < 0.83 and 0.12 < thresholds[1] < 0.88  # both separate the voxels perfectly
+    assert metrics["forecast"]["iou"] == pytest.approx([1.0, 1.0])
+    assert metrics["held still"]["iou"] == pytest.approx([1.0, 1 / 3])  # [1, 1, 0, 0] against [0, 1, 1, 0]
+    assert metrics[uw.STATIC]["iou"] == pytest.approx([1.0, 1 / 3])  # the true present copied: the same here
+    assert metrics[uw.FULL]["iou"] == pytest.approx([0.5, 0.5])
 
 
 def test_class_weights_are_inverse_square_roots_of_the_counts():
@@ -928,7 +953,7 @@ def test_depth_targets_are_the_nearest_lidar_return_of_each_cell():
         nearest = {}  # a loop over the points: (row, column) of the feature cell -> the nearest return's depth
         for p in points:
             u, v, z = project(p, K, c2e)
-            i, j = math.floor((v + 0.5) / uw.FEATURE_STRIDE), math.floor((u + 0.5) / uw.FEATURE_STRIDE)
+            i, j = (math.floor((v + 0.5) / uw.FEATURE_STRIDE), math.floor((u + 0.5) / uw.FEATURE_STRIDE))
             if z > 1e-3 and 0 <= i < targets.shape[1] and 0 <= j < targets.shape[2]:
                 nearest[i, j] = min(nearest.get((i, j), np.inf), z)
                 if nearest[i, j] == z and round(v) in range(36) and round(u) in range(64):  # and its pixel's depth
@@ -968,7 +993,7 @@ def test_labels_with_moving_cars_moved_do_not_smear():
 
 
 def test_pretraining_in_turn_starts_from_the_last_encoder_and_depth_trains_the_image_encoder():
-    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy", "lidar_depth"))
+    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy", "seen_free", "lidar_depth"))
     model, history = uw.pretrain(CFG, data, steps=3, objective="depth", log_every=0)
     torch.manual_seed(CFG.seed)
     fresh = uw.UniWorld(CFG)  # the weights pretrain started from
@@ -1047,7 +1072,7 @@ def test_iou_and_semantic_metrics_match_counting_by_hand():
     tp, fp, fn = (pred & target).sum(), (pred & ~target).sum(), (~pred & target).sum()
     assert uw.iou(pred, target) == pytest.approx(tp / (tp + fp + fn))
     mask = rng.random((3, 4, 5)) > 0.5
-    tp, fp, fn = (pred & target & mask).sum(), (pred & ~target & mask).sum(), (~pred & target & mask).sum()
+    tp, fp, fn = ((pred & target & mask).sum(), (pred & ~target & mask).sum(), (~pred & target & mask).sum())
     assert uw.iou(pred, target, mask) == pytest.approx(tp / (tp + fp + fn))
     sp, st = rng.integers(0, 7, (2, 8, 6, 6)), rng.integers(0, 7, (2, 8, 6, 6))
     m = uw.semantic_metrics(sp, st)
@@ -1260,8 +1285,7 @@ def check_claims(res, stdout):
         else:
             expected = "holds" if c["diff"] > 2 * c["se"] else "fails" if c["diff"] < -2 * c["se"] else "tie"
             assert c["verdict"] == expected, c
-        shown = c["verdict"].upper() if c["verdict"] == "fails" else c["verdict"]
-        assert f"{shown:<6} {c['claim']}: {c['a']:.3f} vs {c['b']:.3f}" in stdout
+        assert uw.claim_line(c) in stdout
 
 
 def config_of(res):
@@ -1311,13 +1335,16 @@ def test_every_experiment_runs_quick(tmp_path, name):
     res = json.load(open(tmp_path / name / "results.json"))
     assert res["experiment"] == name and res["seeds"] == 1 and len(res["runs"]) == 1
     check_claims(res, out.stdout)
-    assert {r["arm"] for r in res["summary"] if r["task"] in uw.TASKS and r["fraction"]} == set(uw.EXPERIMENTS[name][0])
-    assert all({"map", "nds", "mATE", "mAVE"} <= set(r) for r in res["summary"] if r["task"] == "detection")
+    arms, _, tasks, _ = uw.EXPERIMENTS[name]
+    fine_tuned = {r["arm"] for r in res["runs"][0] if r["task"] in uw.TASKS and r["fraction"]}
+    assert fine_tuned == (set(arms) if tasks else set())
+    assert all({"map", "nds", "mATE", "mAVE"} <= set(r) for r in res["runs"][0] if r["task"] == "detection")
     assert os.path.getsize(tmp_path / name / f"{name}.png") > 1000
-    table = run_cli("--table", str(tmp_path), cwd=tmp_path).stdout.splitlines()  # the README's table of the results
-    assert len(table) == 2 + len(res["claims"]) and all(
-        f"| {c['claim']} |" in line for c, line in zip(res["claims"], table[2:])
-    )
+    table = run_cli("--table", str(tmp_path), cwd=tmp_path).stdout.splitlines()  # the README's tables
+    full = table[table.index("") + 3 :]  # the second table: every claim, at these seeds and pooled
+    assert len(full) == len(res["claims"])
+    for c, line in zip(res["claims"], full):
+        assert line.startswith(f"| {c['claim']} |") and line.count(uw.verdict_text(c)) == 2, line  # one set = pooled
 
 
 def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path):
@@ -1341,6 +1368,8 @@ def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path
     ]:
         bad = run_cli(*args, cwd=tmp_path)
         assert bad.returncode != 0 and message in bad.stderr, (args, bad.stderr[-300:])
+    bad = run_cli("--demo", "--device", "tpu9", cwd=tmp_path)
+    assert bad.returncode != 0 and bad.stderr.strip().splitlines()[-1].endswith("use cpu or cuda"), bad.stderr
     if not torch.cuda.is_available():
         bad = run_cli("--demo", "--device", "cuda", cwd=tmp_path)
         assert bad.returncode != 0 and "no CUDA" in bad.stderr
@@ -1368,3 +1397,211 @@ def test_notebook_runs_top_to_bottom(name):
     NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": os.path.dirname(path)}}
     ).execute()  # raises CellExecutionError on the first failing cell
+
+
+# ---- the levers that let the 4D forecast learn motion ---------------------------
+
+
+def carry_by_loop(prob, motion, k, max_shift):
+    """uw.carry written as a loop over cells and displacements: content of cell (y, x) goes to (y + k dy, x + k dx)."""
+    rx, ry = max_shift
+    B, D, H, W = prob.shape
+    out = torch.zeros_like(prob)
+    for b, y, x in itertools.product(range(B), range(H), range(W)):
+        for j, (dy, dx) in enumerate(itertools.product(range(-ry, ry + 1), range(-rx, rx + 1))):
+            ty, tx = y + k * dy, x + k * dx
+            if 0 <= ty < H and 0 <= tx < W:
+                out[b, :, ty, tx] += prob[b, :, y, x] * motion[b, j, y, x]
+    return out
+
+
+def test_carry_moves_each_cell_by_its_displacements_as_a_loop_does():
+    gen = torch.Generator().manual_seed(5)
+    prob = torch.rand(2, 3, 6, 7, generator=gen)
+    for max_shift, k in [((2, 1), 1), ((2, 1), 2), ((1, 0), 3), ((0, 0), 2)]:
+        shifts = (2 * max_shift[0] + 1) * (2 * max_shift[1] + 1)
+        motion = torch.rand(2, shifts, 6, 7, generator=gen).softmax(1)
+        expected = carry_by_loop(prob, motion, k, max_shift)
+        torch.testing.assert_close(uw.carry(prob, motion, k, max_shift), expected)
+    # by hand: one occupied cell whose whole motion is one cell per keyframe along +x, two keyframes on
+    prob = torch.zeros(1, 1, 3, 5)
+    prob[0, 0, 1, 1] = 1.0
+    motion = torch.zeros(1, 9, 3, 5)  # max_shift (1, 1): (dy, dx) in row-major order, (0, +1) is index 5
+    motion[:, 5] = 1.0
+    moved = uw.carry(prob, motion, 2, (1, 1))
+    assert moved[0, 0, 1, 3] == 1.0 and moved.sum() == 1.0
+
+
+def test_the_decoder_carries_the_present_above_the_ground_and_adds_its_change():
+    cfg = uw.Config(decoder_channels=2, max_shift=(1, 1))
+    decoder = uw.OccupancyDecoder(cfg).eval()
+    seen = {}
+    decoder.mlp.register_forward_hook(lambda module, inputs, output: seen.update(out=output))
+    with torch.no_grad():
+        decoder.motion.bias.zero_()
+        decoder.motion.bias[5] = 50.0  # every cell moves one cell per keyframe along +x
+        bev = torch.randn(1, cfg.bev_channels, 8, 8, generator=torch.Generator().manual_seed(1))
+        logits = decoder(bev)  # (1, T, D, 8, 8)
+    raw = seen["out"]  # the MLP's own outputs: the present, and the change at each horizon
+    now = torch.sigmoid(raw[:, 0])
+    g = cfg.ground_layer + 1
+    for k in range(1, 1 + cfg.future_frames):
+        carried = torch.zeros_like(now)
+        carried[:, :g] = now[:, :g]  # the ground does not move
+        carried[:, g:, :, k:] = now[:, g:, :, :-k]  # x is the last axis: +x is towards higher indices
+        expected = torch.logit(carried.clamp(1e-4, 1 - 1e-4)) + raw[:, k]
+        torch.testing.assert_close(logits[:, k], expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(logits[:, 0], raw[:, 0])
+    decoder.cfg = dataclasses.replace(cfg, carry=False)  # the paper's decoder: the MLP's outputs are the logits
+    with torch.no_grad():
+        torch.testing.assert_close(decoder(bev), raw)
+
+
+def test_the_motion_field_starts_still_with_probability_one_half():
+    decoder = uw.OccupancyDecoder(CFG)
+    field = decoder.motion_field(torch.randn(1, CFG.bev_channels, 4, 4))
+    stay = field.shape[1] // 2  # (dy, dx) = (0, 0) in row-major order
+    torch.testing.assert_close(field[:, stay], torch.full((1, 4, 4), 0.5))
+    torch.testing.assert_close(field.sum(1), torch.ones(1, 4, 4))
+
+
+def test_seen_free_is_what_the_beams_saw_through_on_a_hand_made_street():
+    cfg = uw.Config(future_frames=1, sweeps_between=0, fused_keyframes=1)
+    scene = one_box_scene((10.5, 0.0, 2.0), (0.5, 8.0, 2.0))  # a wall from x = 10 to 11 m, 4 m tall, ego parked
+    free = uw.seen_free(scene, 0, cfg)  # (T, D, H, W); the grid starts at x, y = -16 m and z = -0.25 m, 1 x 1 x 0.5 m
+    assert free.shape == (2, *cfg.grid_shape)
+
+    def voxel(x, y, z):
+        return (
+            math.floor((z + 0.25) / 0.5),
+            math.floor((y + 16) / 1.0),
+            math.floor((x + 16) / 1.0),
+        )
+
+    for t in range(2):  # the ego does not move: the same at both keyframes
+        assert free[t][voxel(5.5, 0.5, 1.5)]  # between the LiDAR and the wall: the beam reaches on to 10 m
+        assert not free[t][voxel(10.5, 0.5, 1.5)]  # the wall itself
+        assert not free[t][voxel(13.5, 0.5, 1.5)]  # behind the wall: no beam got there
+        assert not free[t][voxel(9.5, 0.5, 1.5)]  # within FREE_MARGIN (1 m) of the return: not counted as seen
+        assert not free[t][voxel(1.5, 0.5, 3.5)]  # 57 degrees up, above the top beam (+10 degrees): never looked at
+    # brute force: a voxel is free where the beam nearest to its centre's direction reaches FREE_MARGIN beyond it
+    ranges = uw.lidar_cast(scene, 0.0, cfg)[0]  # (beams, azimuths)
+    dirs = uw.lidar_dirs(cfg).reshape(cfg.lidar_beams, cfg.lidar_azimuths, 3)
+    gen = np.random.default_rng(0)
+    for _ in range(200):
+        iz, iy, ix = (int(gen.integers(n)) for n in cfg.grid_shape)
+        c = uw.voxel_centers(cfg)[iz, iy, ix] - [0, 0, uw.LIDAR_HEIGHT]
+        r = np.linalg.norm(c)
+        elevation = math.degrees(math.asin(c[2] / r))
+        if not cfg.lidar_elevation[1] - 0.6 < elevation < cfg.lidar_elevation[0] + 0.6:
+            continue  # outside the fan of beams (or at its edge, where rounding picks)
+        b, a = np.unravel_index(np.argmax(dirs @ (c / r)), ranges.shape)  # the nearest beam direction
+        assert free[0, iz, iy, ix] == (ranges[b, a] > r + uw.FREE_MARGIN), (iz, iy, ix)
+
+
+def test_dynamic_voxels_are_changes_that_a_beam_saw_through():
+    cfg = uw.Config()  # the ground is layer 0
+    D = 3
+    occupancy = torch.zeros(1, 2, D, 1, 5, dtype=torch.bool)  # (B, T, D, H, W)
+    free = torch.zeros_like(occupancy)
+    occupancy[0, 0, 1, 0, 0] = True  # a car here now, gone at +0.5 s, where the beam then saw through: moved
+    free[0, 1, 1, 0, 0] = True
+    occupancy[0, 1, 1, 0, 2] = True  # a car arrives where the beam saw through now: moved
+    free[0, 0, 1, 0, 2] = True
+    occupancy[0, 1, 2, 0, 3] = True  # a wall comes into view: nothing saw through it before, not motion
+    occupancy[0, 0, 0, 0, 4] = True  # the ground changes: not counted, the ground does not move
+    free[0, 1, 0, 0, 4] = True
+    occupancy[0, :, 2, 0, 1] = True  # static: occupied at both times
+    dynamic = uw.dynamic_voxels(occupancy, free, cfg)
+    expected = torch.zeros_like(occupancy)
+    expected[0, 1, 1, 0, 0] = expected[0, 1, 1, 0, 2] = True
+    assert torch.equal(dynamic, expected)
+
+
+def test_the_focal_loss_weight_is_a_weighted_mean_of_the_terms_of_eq_1():
+    gen = torch.Generator().manual_seed(3)
+    logits = torch.randn(2, 3, 4, 5, generator=gen) * 2
+    targets = torch.rand(2, 3, 4, 5, generator=gen) > 0.7
+    weight = 1 + 6 * (torch.rand(2, 3, 4, 5, generator=gen) > 0.9).float()
+    p = torch.sigmoid(logits.double())
+    pt = torch.where(targets, p, 1 - p)
+    at = torch.where(targets, 0.25, 0.75)
+    by_hand = (weight * -at * (1 - pt) ** 2 * torch.log(pt)).mean()
+    torch.testing.assert_close(
+        uw.focal_loss(logits, targets, 0.25, 2.0, weight).double(), by_hand, rtol=1e-5, atol=1e-7
+    )
+
+
+def test_pretraining_weights_the_moving_voxels_as_configured():
+    cfg = dataclasses.replace(CFG, dynamic_weight=4.0, depth_weight=0.0)
+    data = uw.scene_samples(cfg, 5, uw.pretraining_labels(cfg, "4d"))
+    seen = []
+
+    def spy(logits, targets, weight):
+        seen.append((targets, weight))
+        return logits.mean()
+
+    uw.pretrain(cfg, {k: v[:2] for k, v in data.items()}, steps=1, loss=spy, log_every=0)
+    targets, weight = seen[0]
+    free = torch.tensor(data["seen_free"][:2])
+    dynamic = uw.dynamic_voxels(targets, free, cfg)
+    assert dynamic.any() and set(weight.unique().tolist()) == {1.0, 4.0}
+    assert torch.equal(weight == 4.0, dynamic)
+    assert uw.pretraining_labels(dataclasses.replace(cfg, dynamic_weight=1.0), "4d") == ("occupancy",)
+
+
+def test_motion_thresholds_are_fitted_on_the_fine_tuning_scenes():
+    T = 1 + CFG.future_frames
+    ids = np.zeros((2, T, 8, 8), np.int16)
+    ids[:, :, 2:4, 2:5] = 1  # one vehicle that stands still
+    out = torch.full((2, 3 * T + 1, 8, 8), math.log(0.08 / 0.92))  # vehicle probability 0.08 everywhere ...
+    out[:, :T, 2:4, 2:5] = math.log(0.3 / 0.7)  # ... and 0.3 on the vehicle: thresholds 0.1 .. 0.25 separate them
+    out[:, T, 3, 3] = math.log(0.2 / 0.8)  # its centre's heatmap peak, 0.2: a centre threshold below that finds it
+    out[:, T + 1 :] = 0.0  # every offset points at the cell itself, near the centre
+    data = dict(inputs_of(2), motion=ids)
+    centre, vehicle = uw.fit_motion_thresholds(Fixed(out), data, "cpu")
+    # the first of the best: at 0.05 every cell of the flat 0.08 heatmap is a peak of its 3 x 3 neighbourhood
+    assert vehicle == pytest.approx(0.10) and centre == pytest.approx(0.10)
+    decoded = uw.decode_motion(out, centre, vehicle)
+    assert uw.motion_metrics(decoded, ids)["vpq"] == pytest.approx(1.0)
+    assert uw.motion_metrics(uw.decode_motion(out), ids)["vpq"] == 0.0  # FIERY's fixed 0.3 and 0.5 find nothing here
+
+
+# ---- the README's tables ----------------------------------------------------------
+
+
+def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
+    # two folders of the loss experiment, 3 seeds each: a difference of +0.01 +- noise, a tie in each, holds pooled
+    gen = np.random.default_rng(0)
+    claims = uw.experiment_claims("loss", CFG)
+    for folder, base in (("a", 0), ("b", 100)):
+        runs = []
+        for _ in range(3):
+            rows = {}
+            for a, b, _ in claims:
+                d = 0.01 + 0.012 * gen.standard_normal()
+                horizons = 1 if a[4] is None else 1 + CFG.future_frames  # a list-valued metric, or one number
+                value_a = [0.5 + d] * horizons
+                value_b = [0.5] * horizons
+                rows.setdefault(a[:3], {})[a[3]] = value_a[0] if a[4] is None else value_a
+                rows.setdefault(b[:3], {})[b[3]] = value_b[0] if a[4] is None else value_b
+            runs.append([dict(task=t, fraction=f, arm=arm, **m) for (t, f, arm), m in rows.items()])
+        res = dict(experiment="loss", config=dataclasses.asdict(dataclasses.replace(CFG, seed=base)), runs=runs)
+        os.makedirs(tmp_path / folder / "loss")
+        json.dump(res, open(tmp_path / folder / "loss" / "results.json", "w"))
+    found = uw.load_runs([str(tmp_path / "a"), str(tmp_path / "b")])
+    all_runs = [r for _, _, runs in found["loss"] for r in runs]
+    pooled = uw.judge(claims, all_runs, CFG, "loss")
+    alone = uw.judge(claims, found["loss"][0][2], CFG, "loss")
+    out = subprocess.run(
+        [sys.executable, os.path.join(HERE, "uniworld.py"), "--table", "a", "b"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    ).stdout
+    assert [c["seeds"] for c in pooled] == [6] * len(claims) and [c["seeds"] for c in alone] == [3] * len(claims)
+    for p, c in zip(pooled, alone):
+        row = next(
+            line for line in out.splitlines()[3:] if line.startswith(f"| {c['claim']} |") and "seeds of" not in line
+        )
+        assert uw.verdict_text(c) in row and uw.verdict_text(p) in row

@@ -64,6 +64,7 @@ os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
 import torch  # noqa: E402
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
 
 # Semantic classes. Ids are stable: they index every label volume and table.
 CLASSES = ("empty", "road", "sidewalk", "terrain", "building", "vegetation", "vehicle")
@@ -78,6 +79,11 @@ FEATURE_STRIDE = 4  # image pixels per feature-map cell along each axis: the ima
 # ---- 1. Config -------------------------------------------------------------
 # One dataclass holds every knob; the defaults are the demo's. It checks itself
 # on construction, so an impossible value fails here, not deep inside a run.
+
+
+POSITIVE = """keyframe_dt lidar_range lr keyframes_per_scene lidar_beams lidar_azimuths image_channels context_channels
+bev_width decoder_channels batch_size pretrain_scenes labelled_scenes eval_scenes"""  # Config fields that must be > 0
+NON_NEGATIVE = "sweeps_between future_frames pretrain_steps finetune_steps weight_decay focal_gamma depth_weight"
 
 
 @dataclass
@@ -108,6 +114,11 @@ class Config:
     context_channels: int = 24  # C: channels of the lifted image features that are splatted into BEV
     bev_width: int = 64  # channels inside the BEV encoder
     decoder_channels: int = 8  # C': channels per height level once the decoder reshapes BEV into 3D
+    # The levers that let the 4D forecast learn motion at this budget (README: where the toy differs from the paper)
+    carry: bool = True  # the future = the present carried by a learnt motion field + the decoder's change
+    max_shift: tuple = (5, 1)  # (x, y) cells per keyframe the motion field can carry a cell: 10 and 2 m/s
+    dynamic_weight: float = 7.0  # focal-loss weight of the voxels whose target changes because something moved
+    depth_weight: float = 1.0  # weight of the LiDAR depth loss on the LSS depth in occupancy pre-training (BEVDepth)
     blind: bool = False  # replace every image by zeros: the blind baseline, left with what a layout prior can learn
     # Training.
     batch_size: int = 2  # samples per step (on a CPU, 2 learns more per second than 4)
@@ -124,12 +135,24 @@ class Config:
     seed: int = 0  # the one seed: scene seeds, weight initialisation and batch order derive from it
 
     def __post_init__(self):
-        lo, hi = np.array(self.pc_range[:3], float), np.array(self.pc_range[3:], float)
-        whole = lambda x: np.allclose(x, np.round(x), rtol=0, atol=1e-6)
-        grid_ok = lambda v: len(v) == 6 and all(lo < hi) and lo[2] <= 0 < hi[2]
-        voxels_ok = lambda v: len(v) == 3 and min(v) > 0 and whole((hi - lo) / v)
-        stride_ok = lambda v: min(v) > 0 and not np.any(np.mod(v, FEATURE_STRIDE))
-        bins_ok = lambda v: 0 < v[0] < v[1] and v[2] > 0 and whole((v[1] - v[0]) / v[2])
+        lo = np.array(self.pc_range[:3], float)
+        hi = np.array(self.pc_range[3:], float)
+
+        def whole(x):
+            return np.allclose(x, np.round(x), rtol=0, atol=1e-6)
+
+        def grid_ok(v):
+            return len(v) == 6 and all(lo < hi) and lo[2] <= 0 < hi[2]
+
+        def voxels_ok(v):
+            return len(v) == 3 and min(v) > 0 and whole((hi - lo) / v)
+
+        def stride_ok(v):
+            return min(v) > 0 and not np.any(np.mod(v, FEATURE_STRIDE))
+
+        def bins_ok(v):
+            return 0 < v[0] < v[1] and v[2] > 0 and whole((v[1] - v[0]) / v[2])
+
         rules = [  # (fields, test of each one's value, what a legal value is); the later ones rely on pc_range
             ("pc_range", grid_ok, "(x_min, y_min, z_min, x_max, y_max, z_max) with min < max and z_min <= 0 < z_max"),
             ("voxel_size", voxels_ok, "3 edges > 0 that split every range of pc_range into whole voxels"),
@@ -140,11 +163,10 @@ class Config:
             ("camera_fov back_camera_fov", lambda v: 0 < v < 180, "in (0, 180) degrees"),
             ("label_fraction", lambda v: 0 < v <= 1, "in (0, 1]"),
             ("history_frames", lambda v: 0 <= v <= 2, "0, 1 or 2 (make_scene keeps the cars apart 2 s back)"),
-            ("keyframe_dt lidar_range lr keyframes_per_scene lidar_beams lidar_azimuths", lambda v: v > 0, "> 0"),
-            ("image_channels context_channels bev_width decoder_channels batch_size", lambda v: v > 0, "> 0"),
-            ("pretrain_scenes labelled_scenes eval_scenes", lambda v: v > 0, "> 0"),
-            ("sweeps_between future_frames pretrain_steps finetune_steps", lambda v: v >= 0, ">= 0"),
-            ("weight_decay focal_gamma", lambda v: v >= 0, ">= 0"),
+            (POSITIVE, lambda v: v > 0, "> 0"),
+            (NON_NEGATIVE, lambda v: v >= 0, ">= 0"),
+            ("dynamic_weight", lambda v: v >= 1, ">= 1 (1: no extra weight)"),
+            ("max_shift", lambda v: len(v) == 2 and min(v) >= 0 and all(int(x) == x for x in v), "2 whole cells >= 0"),
         ]
         for names, legal, rule in rules:
             for name in names.split():
@@ -152,27 +174,27 @@ class Config:
                     raise ValueError(f"Config.{name} = {getattr(self, name)!r}: must be {rule}")
 
     @property
-    def grid_shape(self) -> tuple:
+    def grid_shape(self):
         """(D, H, W) = voxels along (z, y, x)."""
         return tuple(round((self.pc_range[i + 3] - self.pc_range[i]) / self.voxel_size[i]) for i in (2, 1, 0))
 
     @property
-    def ground_layer(self) -> int:
+    def ground_layer(self):
         """Index of the voxel layer that holds the ground, z = 0."""
         return math.floor(-self.pc_range[2] / self.voxel_size[2])
 
     @property
-    def num_depth_bins(self) -> int:
+    def num_depth_bins(self):
         """Dd."""
         return round((self.depth_bins[1] - self.depth_bins[0]) / self.depth_bins[2])
 
     @property
-    def feature_size(self) -> tuple:
+    def feature_size(self):
         """(h, w) of the image feature map."""
         return self.image_size[0] // FEATURE_STRIDE, self.image_size[1] // FEATURE_STRIDE
 
     @property
-    def bev_channels(self) -> int:
+    def bev_channels(self):
         """Channels of the BEV encoder's output, C' * D: the decoder reads them as C' channels at D heights."""
         return self.decoder_channels * self.grid_shape[0]
 
@@ -192,7 +214,7 @@ class Config:
 PARKING_WIDTH = 2.5  # a parking lane, m
 CAR_SIZE = (4.5, 1.9, 1.6)  # length, width, height, m
 CAR_GAP = 2.0  # the least gap between two cars of one lane at any time the scene is looked at, m
-MAX_SPEED, STOPPED = 10.0, 0.2  # m/s of the fastest car; the share of cars in a driving lane that stand still
+MAX_SPEED, STOPPED = (10.0, 0.2)  # m/s of the fastest car; the share of cars in a driving lane that stand still
 STREET = (-70.0, 130.0)  # s range of a street, m: enough for every keyframe's grid and sensors
 FACADES = np.array([[0.80, 0.55, 0.40], [0.85, 0.80, 0.65], [0.60, 0.60, 0.65], [0.70, 0.35, 0.30], [0.90, 0.90, 0.85]])
 PAINTS = np.array([[0.85, 0.1, 0.1], [0.1, 0.3, 0.9], [0.95, 0.8, 0.1], [0.1, 0.7, 0.3], [0.9, 0.45, 0.1]])
@@ -245,31 +267,45 @@ def world_to_road(scene: Scene, xy):
     return sl[..., 0], sl[..., 1]
 
 
-def make_scene(cfg: Config, seed: int) -> Scene:
+def make_scene(cfg: Config, seed):
     """A random street for `seed` (same seed -> identical scene)."""
     rng = np.random.default_rng(seed)
     start, end = STREET
-    lanes, width = rng.integers(1, 4), rng.uniform(3.0, 3.75)
-    ego_index, ego_speed = rng.integers(lanes), rng.uniform(3.0, 9.0)
-    # boxes: s, l, length, width, height, yaw to the road, speed along s, r, g, b, class; trees: s, l, crown radius
-    boxes, trees, road_edge, sidewalk_edge = [], [], [], []
+    lanes = rng.integers(1, 4)
+    width = rng.uniform(3.0, 3.75)
+    ego_index = rng.integers(lanes)
+    ego_speed = rng.uniform(3.0, 9.0)
+    boxes = []  # s, l, length, width, height, yaw to the road, speed along s, r, g, b, class
+    trees = []  # s, l, crown radius
+    road_edge = []
+    sidewalk_edge = []
 
     def add(s, l, size, color, cls, yaw=0.0, speed=0.0):
         boxes.append((s, l, *size, yaw, speed, *color, cls))
 
-    paint = lambda: PAINTS[rng.integers(len(PAINTS))]
-    speed = lambda direction: direction * (0.0 if rng.random() < STOPPED else rng.uniform(0.5, MAX_SPEED))
+    def paint():
+        """A random car colour."""
+        return PAINTS[rng.integers(len(PAINTS))]
+
+    def draw_speed(direction):
+        """A moving car's velocity along s: standing in traffic with probability STOPPED."""
+        return direction * (0.0 if rng.random() < STOPPED else rng.uniform(0.5, MAX_SPEED))
+
     # cars of one lane keep clear of each other from before the first past frame (history and the widest fusion
     # window) to after the last future keyframe
-    t0, t1 = -4 * cfg.keyframe_dt, (cfg.keyframes_per_scene + cfg.future_frames + 2) * cfg.keyframe_dt
+    t0 = -4 * cfg.keyframe_dt
+    t1 = (cfg.keyframes_per_scene + cfg.future_frames + 2) * cfg.keyframe_dt
     for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
         parking = rng.random() < 0.6
         road_edge.append(lanes * width + parking * PARKING_WIDTH)
         sidewalk_edge.append(road_edge[-1] + rng.uniform(2.0, 4.0))
         s = start
         while s < end:  # a row of buildings behind the sidewalk and some grass
-            length, depth, height = rng.uniform(6, 15), rng.uniform(6, 12), rng.uniform(4, 12)
-            setback, color = sidewalk_edge[-1] + rng.uniform(0.5, 4.0), FACADES[rng.integers(5)] * rng.uniform(0.8, 1.1)
+            length = rng.uniform(6, 15)
+            depth = rng.uniform(6, 12)
+            height = rng.uniform(4, 12)
+            setback = sidewalk_edge[-1] + rng.uniform(0.5, 4.0)
+            color = FACADES[rng.integers(5)] * rng.uniform(0.8, 1.1)
             add(s + length / 2, side * (setback + depth / 2), (length, depth, height), color, BUILDING)
             s += length + rng.uniform(0.5, 5)
         for s in np.arange(start, end, CAR_SIZE[0] + 3.5) + rng.uniform(0, 3):  # parked cars face their traffic
@@ -282,23 +318,32 @@ def make_scene(cfg: Config, seed: int) -> Scene:
             add(s, l, (0.35, 0.35, 2.4), (0.40, 0.28, 0.18), VEGETATION)
             s += rng.uniform(7, 16)
         for i in range(lanes):  # moving cars: a chain ahead of an anchor car (the ego in its lane) and one behind it
-            direction, l = -side, side * (i + 0.5) * width  # right-hand traffic
+            direction = -side  # right-hand traffic
+            l = side * (i + 0.5) * width
             ego = side < 0 and i == ego_index
-            anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), speed(direction))
+            anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), draw_speed(direction))
             if not ego:
                 add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, anchor[1])
             for step in (1, -1):
                 s, v = anchor
                 while start < s < end:
-                    v_next = speed(direction)
+                    v_next = draw_speed(direction)
                     rear, front = (v, v_next) if step > 0 else (v_next, v)  # the gap s_front - s_rear shrinks by
                     closing = max((rear - front) * t1, (rear - front) * t0)  # at most this much within [t0, t1]
-                    s, v = s + step * (CAR_SIZE[0] + CAR_GAP + closing + rng.exponential(8.0)), v_next
+                    s = s + step * (CAR_SIZE[0] + CAR_GAP + closing + rng.exponential(8.0))
+                    v = v_next
                     if start < s < end:
                         add(s, l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, v)
-    b, t = np.array(boxes, float), np.array(trees)
-    s, l, size, yaw_to_road, speed, color, cls = b[:, 0], b[:, 1], b[:, 2:5], b[:, 5], b[:, 6], b[:, 7:10], b[:, 10]
-    yaw, origin = rng.uniform(-math.pi, math.pi), rng.uniform(-100, 100, 2)  # where the street lies in the world
+    b = np.array(boxes, float)
+    t = np.array(trees)
+    s, l = b[:, 0], b[:, 1]
+    size = b[:, 2:5]
+    yaw_to_road = b[:, 5]
+    speed = b[:, 6]
+    color = b[:, 7:10]
+    cls = b[:, 10]
+    yaw = rng.uniform(-math.pi, math.pi)  # where the street lies in the world
+    origin = rng.uniform(-100, 100, 2)
     centre = np.column_stack([origin + rotate_yaw(np.stack([s, l], -1), yaw), size[:, 2] / 2])  # on the ground
     velocity = rotate_yaw(np.stack([speed, np.zeros_like(speed)], -1), yaw)
     boxes = dict(box_center=centre, box_half=size / 2, box_yaw=yaw + yaw_to_road, box_velocity=velocity)
@@ -311,7 +356,7 @@ def make_scene(cfg: Config, seed: int) -> Scene:
     return Scene(road_origin=origin, road_yaw=yaw, **boxes, **crowns, **ego, **street)
 
 
-def ego_pose(scene: Scene, t: float) -> np.ndarray:
+def ego_pose(scene: Scene, t):
     """ego2world (4, 4) at time t: position on the weaving lane, heading along
     the velocity (the derivative of the path)."""
     amp, omega, phase = scene.weave
@@ -325,14 +370,14 @@ def ego_pose(scene: Scene, t: float) -> np.ndarray:
     return pose
 
 
-def boxes_at(scene: Scene, t: float) -> np.ndarray:
+def boxes_at(scene: Scene, t):
     """Box centres (J, 3) at time t."""
     c = scene.box_center.copy()
     c[:, :2] += scene.box_velocity * t
     return c
 
 
-def ground_class(scene: Scene, xy) -> np.ndarray:
+def ground_class(scene: Scene, xy):
     """Class of the ground (road / sidewalk / terrain) at world xy (..., 2)."""
     _, l = world_to_road(scene, xy)
     left = (l > 0).astype(int)  # which side's edges apply
@@ -353,8 +398,10 @@ CULL_RADIUS = 45.0  # solids farther than this from the ego are skipped, m
 def _in_cone(origin, dirs, centers, radii):
     """Which bounding spheres (centers (J, 3), radii (J,)) the bundle of rays
     can reach: near enough, and inside the cone around the rays' mean direction."""
-    unit, rel = dirs / np.linalg.norm(dirs, axis=1, keepdims=True), centers - origin
-    axis, dist = unit.mean(0), np.linalg.norm(rel, axis=1)
+    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    rel = centers - origin
+    axis = unit.mean(0)
+    dist = np.linalg.norm(rel, axis=1)
     if np.linalg.norm(axis) < 0.5:  # rays all around: cull by distance only
         return dist < CULL_RADIUS + radii
     axis /= np.linalg.norm(axis)
@@ -364,7 +411,7 @@ def _in_cone(origin, dirs, centers, radii):
     return (dist < CULL_RADIUS + radii) & ((angle - slack < half_angle) | (dist <= radii))
 
 
-def cast_rays(scene: Scene, t: float, origin: np.ndarray, dirs: np.ndarray):
+def cast_rays(scene: Scene, t, origin, dirs):
     """Nearest hit of rays o + s d (world frame) at time t: the ground plane,
     then boxes, then spheres, each overwriting the hits it is nearer than.
 
@@ -386,19 +433,20 @@ def cast_rays(scene: Scene, t: float, origin: np.ndarray, dirs: np.ndarray):
     return hit["s"], hit["cls"], hit["normal"], hit["color"], hit["box"]
 
 
-def _hit_boxes(scene: Scene, t: float, origin, dirs, hit: dict):
+def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     """Slab test of the rays against the yawed boxes near them, in each box's own frame."""
     centers = boxes_at(scene, t)
     near = np.nonzero(_in_cone(origin, dirs, centers, np.linalg.norm(scene.box_half, axis=1)))[0]
     if not len(near):
         return
-    half, yaw = scene.box_half[near], scene.box_yaw[near]
+    half = scene.box_half[near]
+    yaw = scene.box_yaw[near]
     o_loc = rotate_yaw(origin - centers[near], -yaw)  # (J', 3): the rays' origin in every box's frame
     d_loc = rotate_yaw(dirs[:, None], -yaw)  # (R, J', 3): every ray's direction in every box's frame
     d = np.where(np.abs(d_loc) < 1e-12, 1e-12, d_loc)
-    s1, s2 = (-half - o_loc) / d, (half - o_loc) / d  # (R, J', 3): where the ray crosses each slab's two planes
+    s1, s2 = ((-half - o_loc) / d, (half - o_loc) / d)  # (R, J', 3): where the ray crosses each slab's two planes
     enter = np.minimum(s1, s2)
-    s_in, s_out = enter.max(-1), np.maximum(s1, s2).min(-1)  # (R, J'): where the ray enters and leaves the box
+    s_in, s_out = (enter.max(-1), np.maximum(s1, s2).min(-1))  # (R, J'): where the ray enters and leaves the box
     s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
     k = s_in.argmin(1)  # the nearest box of every ray
     s = s_in[np.arange(len(dirs)), k]
@@ -409,17 +457,20 @@ def _hit_boxes(scene: Scene, t: float, origin, dirs, hit: dict):
     n_loc = np.zeros((len(r), 3))
     n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
-    hit["s"][r], hit["cls"][r], hit["box"][r] = s[r], scene.box_class[near[k]], near[k]
+    hit["s"][r] = s[r]
+    hit["cls"][r] = scene.box_class[near[k]]
+    hit["box"][r] = near[k]
     p_loc = o_loc[k] + s[r, None] * d_hit
     hit["color"][r] = _box_texture(scene.box_color[near[k]], scene.box_class[near[k]], n_loc, p_loc, half[k])
 
 
-def _hit_spheres(scene: Scene, origin, dirs, hit: dict):
+def _hit_spheres(scene: Scene, origin, dirs, hit):
     """Nearest intersection of the rays with the (static) spheres near them: |o + s d - c| = r."""
     near = _in_cone(origin, dirs, scene.sphere_center, scene.sphere_radius)
     if not near.any():
         return
-    c, rad = scene.sphere_center[near], scene.sphere_radius[near]
+    c = scene.sphere_center[near]
+    rad = scene.sphere_radius[near]
     oc = origin - c  # (Q', 3)
     a = (dirs**2).sum(1)[:, None]  # (R, 1)
     b = dirs @ oc.T  # (R, Q')
@@ -431,7 +482,9 @@ def _hit_spheres(scene: Scene, origin, dirs, hit: dict):
     r = s < hit["s"]
     p = origin + s[r, None] * dirs[r]
     hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
-    hit["s"][r], hit["cls"][r], hit["box"][r] = s[r], VEGETATION, -1
+    hit["s"][r] = s[r]
+    hit["cls"][r] = VEGETATION
+    hit["box"][r] = -1
     leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
     hit["color"][r] = scene.sphere_color[near][k[r]] * leaf[:, None]
 
@@ -494,7 +547,7 @@ def camera_rig(cfg: Config):
 LIDAR_HEIGHT = 1.8  # m, the LiDAR spins on the roof at ego (0, 0, 1.8)
 
 
-def lidar_dirs(cfg: Config) -> np.ndarray:
+def lidar_dirs(cfg: Config):
     """Unit beam directions (beams * azimuths, 3) in the ego frame."""
     el = np.radians(np.linspace(cfg.lidar_elevation[0], cfg.lidar_elevation[1], cfg.lidar_beams))
     # half a step off the ego axes: a return at exactly x = 0 or y = 0 would lie on a voxel boundary, where the
@@ -504,34 +557,55 @@ def lidar_dirs(cfg: Config) -> np.ndarray:
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
 
 
-def lidar_sweep(scene: Scene, t: float, cfg: Config):
+def lidar_cast(scene: Scene, t, cfg: Config):
+    """Every beam of one LiDAR revolution at time t (taken as instantaneous),
+    each (beams, azimuths): its range (inf where nothing is hit within
+    lidar_range), the class id and the index of the box it hits (-1 for the
+    ground and tree crowns)."""
+    pose = ego_pose(scene, t)
+    d_ego = lidar_dirs(cfg)
+    origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
+    dist = np.empty(len(d_ego))
+    cls = np.empty(len(d_ego), int)
+    box = np.empty(len(d_ego), int)
+    for sector in np.array_split(np.arange(len(d_ego)).reshape(cfg.lidar_beams, -1), 8, axis=1):
+        sector = sector.ravel()  # cast 45 degree sectors separately, so that culling works
+        dist[sector], cls[sector], _, _, box[sector] = cast_rays(scene, t, origin, d_ego[sector] @ pose[:3, :3].T)
+    dist[dist >= cfg.lidar_range] = np.inf
+    shape = (cfg.lidar_beams, cfg.lidar_azimuths)
+    return dist.reshape(shape), cls.reshape(shape), box.reshape(shape)
+
+
+def lidar_returns(ranges, cls, box, cfg: Config):
+    """The returns of a lidar_cast: points (P, 3) in the ego frame, their class ids (P,) and box indices (P,)."""
+    hit = np.isfinite(ranges.ravel())
+    points = lidar_dirs(cfg)[hit] * ranges.ravel()[hit, None] + [0, 0, LIDAR_HEIGHT]
+    return points, cls.ravel()[hit], box.ravel()[hit]
+
+
+def lidar_sweep(scene: Scene, t, cfg: Config):
     """One LiDAR revolution at time t (taken as instantaneous).
 
     Returns points (P, 3) in the ego frame at t, their class ids (P,) and the
     index of the box each hit (P,), -1 for the ground and tree crowns.
     """
-    pose, d_ego = ego_pose(scene, t), lidar_dirs(cfg)
-    origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
-    dist, cls, box = np.empty(len(d_ego)), np.empty(len(d_ego), int), np.empty(len(d_ego), int)
-    for sector in np.array_split(np.arange(len(d_ego)).reshape(cfg.lidar_beams, -1), 8, axis=1):
-        sector = sector.ravel()  # cast 45 degree sectors separately, so that culling works
-        dist[sector], cls[sector], _, _, box[sector] = cast_rays(scene, t, origin, d_ego[sector] @ pose[:3, :3].T)
-    ok = dist < cfg.lidar_range
-    return d_ego[ok] * dist[ok, None] + [0, 0, LIDAR_HEIGHT], cls[ok], box[ok]
+    return lidar_returns(*lidar_cast(scene, t, cfg), cfg)
 
 
-def render_frame(scene: Scene, kf: int, cfg: Config, lidar: bool = True) -> dict:
+def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
     """Sensor data of keyframe kf: six shaded images, their depth maps, the
     poses and, if `lidar`, a LiDAR sweep. Returns images (N, 3, Hi, Wi) float32
     in [0, 1]; depth (N, Hi, Wi) metres along each camera's z axis (inf =
     nothing hit); intrinsics (N, 3, 3); cam2ego (N, 4, 4); ego2world (4, 4);
     lidar (P, 3) in the ego frame; lidar_labels (P,)."""
-    t, (intrinsics, cam2ego, _) = kf * cfg.keyframe_dt, camera_rig(cfg)
+    t = kf * cfg.keyframe_dt
+    intrinsics, cam2ego, _ = camera_rig(cfg)
     pose = ego_pose(scene, t)
     hgt, wid = cfg.image_size
     v, u = np.meshgrid(np.arange(hgt), np.arange(wid), indexing="ij")
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
-    images, depth = [], []
+    images = []
+    depth = []
     for i in range(len(intrinsics)):
         cam2world = pose @ cam2ego[i]
         d = (pix @ np.linalg.inv(intrinsics[i]).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
@@ -562,7 +636,19 @@ def render_frame(scene: Scene, kf: int, cfg: Config, lidar: bool = True) -> dict
 # standing in for human annotation.
 
 
-def fuse_lidar(scene: Scene, kf: int, cfg: Config, num_keyframes=None, ego_kf=None, cache=None, with_labels=False):
+def cached_sweep(scene: Scene, sweep, cfg: Config, cache):
+    """LiDAR sweep number `sweep` (at t = sweep * keyframe_dt / (sweeps_between + 1)), cast once per cache: its
+    returns in the world frame, their class ids and box indices, and its range image (beams, azimuths)."""
+    if sweep not in cache:
+        t = sweep * cfg.keyframe_dt / (cfg.sweeps_between + 1)
+        ranges, cls, box = lidar_cast(scene, t, cfg)
+        points, cls, box = lidar_returns(ranges, cls, box, cfg)
+        pose = ego_pose(scene, t)
+        cache[sweep] = (points @ pose[:3, :3].T + pose[:3, 3], cls, box, ranges)  # ego(t) -> world
+    return cache[sweep]
+
+
+def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, cache=None, with_labels=False):
     """LiDAR of `num_keyframes` keyframes centred on keyframe kf, plus the sweeps
     between them, in the ego frame of keyframe `ego_kf` (default kf). With
     cfg.move_cars every moving car's points go with its box to the time of kf
@@ -574,17 +660,15 @@ def fuse_lidar(scene: Scene, kf: int, cfg: Config, num_keyframes=None, ego_kf=No
     n = cfg.fused_keyframes if num_keyframes is None else num_keyframes
     if n < 1 or n % 2 == 0:
         raise ValueError(f"num_keyframes = {n}: must be odd and >= 1 (a window centred on keyframe kf)")
-    half, per = (n - 1) // 2, cfg.sweeps_between + 1
+    half = (n - 1) // 2  # keyframes on either side of kf
+    per = cfg.sweeps_between + 1  # sweeps per keyframe interval
     cache = {} if cache is None else cache
     world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
-    points, labels = [], []
+    points = []
+    labels = []
     for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
         t = sweep * cfg.keyframe_dt / per
-        if sweep not in cache:
-            p, c, box = lidar_sweep(scene, t, cfg)
-            pose = ego_pose(scene, t)
-            cache[sweep] = (p @ pose[:3, :3].T + pose[:3, 3], c, box)  # ego(t) -> world
-        world, c, box = cache[sweep]
+        world, c, box, _ = cached_sweep(scene, sweep, cfg, cache)
         if cfg.move_cars:  # the velocity of the box each point is on (0 for static ones and for the ground)
             v = np.where(box[:, None] >= 0, scene.box_velocity[box], 0.0)
             world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
@@ -594,7 +678,7 @@ def fuse_lidar(scene: Scene, kf: int, cfg: Config, num_keyframes=None, ego_kf=No
     return (points, np.concatenate(labels)) if with_labels else points
 
 
-def voxelize(points: np.ndarray, cfg: Config) -> np.ndarray:
+def voxelize(points, cfg: Config):
     """Binary occupancy (D, H, W) of points (P, 3) in the ego frame; (Z, Y, X) order."""
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -607,7 +691,7 @@ def voxelize(points: np.ndarray, cfg: Config) -> np.ndarray:
     return grid
 
 
-def occupancy_targets(scene: Scene, kf: int, cfg: Config, cache: dict | None = None) -> np.ndarray:
+def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
     """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes kf, kf+1,
     ..., kf+F, every one in the ego frame of keyframe kf."""
     cache = {} if cache is None else cache
@@ -615,22 +699,67 @@ def occupancy_targets(scene: Scene, kf: int, cfg: Config, cache: dict | None = N
     return np.stack([voxelize(points, cfg) for points in frames])
 
 
+FREE_MARGIN = 1.0  # m: a voxel is seen free where the beam pointing at its centre reaches this much beyond it
+
+
+def seen_free(scene: Scene, kf, cfg: Config, cache=None):
+    """(T, D, H, W) bool, in the ego frame of keyframe kf: the voxels that the
+    LiDAR sweep of keyframe kf + k saw through, at every horizon k. A voxel is
+    seen free where the beam pointing nearest to its centre reaches FREE_MARGIN
+    or more beyond it; a voxel no beam reached (behind a wall, above the top
+    beam) is not. Label-free, like the occupancy: the sweep's own ranges."""
+    cache = {} if cache is None else cache
+    pose_kf = ego_pose(scene, kf * cfg.keyframe_dt)
+    centres = voxel_centers(cfg) @ pose_kf[:3, :3].T + pose_kf[:3, 3]  # (D, H, W, 3) world
+    top, bottom = cfg.lidar_elevation
+    n = cfg.lidar_azimuths
+    out = []
+    for k in range(1 + cfg.future_frames):
+        ranges = cached_sweep(scene, (kf + k) * (cfg.sweeps_between + 1), cfg, cache)[3]
+        pose = ego_pose(scene, (kf + k) * cfg.keyframe_dt)
+        c = (centres - pose[:3, 3]) @ pose[:3, :3] - [0, 0, LIDAR_HEIGHT]  # (D, H, W, 3) from the LiDAR at kf + k
+        r = np.linalg.norm(c, axis=-1)
+        elevation = np.degrees(np.arcsin(c[..., 2] / r))
+        beam = np.round((top - elevation) / (top - bottom) * (cfg.lidar_beams - 1)).astype(int)
+        azimuth = np.floor(np.arctan2(c[..., 1], c[..., 0]) % (2 * math.pi) / (2 * math.pi / n)).astype(int) % n
+        looked = (beam >= 0) & (beam < cfg.lidar_beams)
+        reach = ranges[np.clip(beam, 0, cfg.lidar_beams - 1), azimuth]  # beam a fires at (a + 1/2) steps
+        out.append(looked & (reach > r + FREE_MARGIN))
+    return np.stack(out)
+
+
+def dynamic_voxels(occupancy, free, cfg: Config):
+    """(B, T, D, H, W) bool from the label-free targets (B, T, D, H, W): the
+    voxels above the ground whose target at horizon k differs from now because
+    something moved, i.e. that are occupied at one of the two times and were
+    seen free at the other. A wall that comes into view also changes the
+    target, but nothing saw through it before, so it does not count."""
+    now, free_now = occupancy[:, :1], free[:, :1]
+    moved = (occupancy & free_now) | (now & free)
+    above = torch.arange(occupancy.shape[2], device=occupancy.device) > cfg.ground_layer  # (D,)
+    return (occupancy != now) & moved & above[:, None, None]
+
+
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
 
 
-def voxel_centers(cfg: Config) -> np.ndarray:
+def voxel_centers(cfg: Config):
     """Ego-frame centre of every voxel, (D, H, W, 3) as (x, y, z)."""
     D, H, W = cfg.grid_shape
-    lo, size = np.array(cfg.pc_range[:3]), np.array(cfg.voxel_size)
+    lo = np.array(cfg.pc_range[:3])
+    size = np.array(cfg.voxel_size)
     iz, iy, ix = np.meshgrid(np.arange(D), np.arange(H), np.arange(W), indexing="ij")
     return lo + (np.stack([ix, iy, iz], -1) + 0.5) * size
 
 
-def box_ids(scene: Scene, t: float, points: np.ndarray, keep: np.ndarray) -> np.ndarray:
+def box_ids(scene: Scene, t, points, keep):
     """1 + the index of the box (of those where `keep` (J,) is true) that holds each world point of points
     (..., 3) at time t; 0 where none does. A box holds its lower faces, not its upper ones."""
-    centers, ids, flat = boxes_at(scene, t), np.zeros(points.shape[:-1], np.int64), points.reshape(-1, 3)
-    middle, reach = flat.mean(0), np.linalg.norm(flat - flat.mean(0), axis=1).max()
+    centers = boxes_at(scene, t)
+    ids = np.zeros(points.shape[:-1], np.int64)
+    flat = points.reshape(-1, 3)
+    middle = flat.mean(0)
+    reach = np.linalg.norm(flat - middle, axis=1).max()
     near = keep & (np.linalg.norm(centers - middle, axis=1) < reach + np.linalg.norm(scene.box_half, axis=1))
     for j in np.nonzero(near)[0]:  # the boxes that can reach the points
         loc = rotate_yaw(points - centers[j], -scene.box_yaw[j])  # the points in the box's frame
@@ -638,13 +767,14 @@ def box_ids(scene: Scene, t: float, points: np.ndarray, keep: np.ndarray) -> np.
     return ids
 
 
-def label_grid(scene: Scene, t: float, ego2world: np.ndarray, cfg: Config, moving_only: bool = False) -> np.ndarray:
+def label_grid(scene: Scene, t, ego2world, cfg: Config, moving_only=False):
     """Class id (D, H, W) of the solid at every voxel centre, with the objects
     where they are at time t and the grid in the ego frame `ego2world`. The
     ground layer takes the ground's class (road, sidewalk, terrain) where no
     box is; spheres override boxes. `moving_only` keeps only moving boxes."""
     p = voxel_centers(cfg) @ ego2world[:3, :3].T + ego2world[:3, 3]  # (D, H, W, 3) world
-    moving, g = np.linalg.norm(scene.box_velocity, axis=1) > 0, cfg.ground_layer
+    moving = np.linalg.norm(scene.box_velocity, axis=1) > 0
+    g = cfg.ground_layer
     ids = box_ids(scene, t, p, moving if moving_only else np.ones_like(moving))
     out = np.where(ids > 0, scene.box_class[ids - 1], EMPTY)
     if not moving_only:
@@ -654,13 +784,13 @@ def label_grid(scene: Scene, t: float, ego2world: np.ndarray, cfg: Config, movin
     return out
 
 
-def semantic_targets(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
+def semantic_targets(scene: Scene, kf, cfg: Config):
     """Dense semantic occupancy (D, H, W) of keyframe kf, class ids in the ego
     frame: the "human annotation" a labelled dataset would provide."""
     return label_grid(scene, kf * cfg.keyframe_dt, ego_pose(scene, kf * cfg.keyframe_dt), cfg)
 
 
-def moving_masks(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
+def moving_masks(scene: Scene, kf, cfg: Config):
     """(T, D, H, W) bool: where moving-object IoU is counted. Horizon k: the
     voxels a moving object fills at keyframe kf or at kf + k (ego frame of kf),
     widened by MOVING_MARGIN voxels in x and y. Without the margin, nearly all
@@ -668,7 +798,8 @@ def moving_masks(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     occupied" would beat any forecast; with it, free space around the cars
     counts too, so a blurry or a stale forecast pays. The ground layer is left
     out: the road under a car is occupied whether or not the car is there."""
-    pose, times = ego_pose(scene, kf * cfg.keyframe_dt), (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
+    pose = ego_pose(scene, kf * cfg.keyframe_dt)
+    times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
     filled = [label_grid(scene, t, pose, cfg, moving_only=True) > 0 for t in times]  # T x (D, H, W)
     masks = np.stack([filled[0] | later for later in filled])  # (T, D, H, W): filled now, or at the horizon
     r = MOVING_MARGIN  # a (2r + 1) x (2r + 1) max-pool over y and x widens every mask by r cells (in NumPy: labels
@@ -678,7 +809,7 @@ def moving_masks(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     return masks
 
 
-def vehicle_boxes(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
+def vehicle_boxes(scene: Scene, kf, cfg: Config):
     """Vehicles whose centre lies in the grid at keyframe kf, in its ego frame:
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
@@ -693,28 +824,31 @@ def vehicle_boxes(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
     return np.concatenate([c[keep], 2 * scene.box_half[keep], yaw[:, None], vel], 1)
 
 
-def vehicle_footprints(scene: Scene, kf: int, cfg: Config) -> np.ndarray:
+def vehicle_footprints(scene: Scene, kf, cfg: Config):
     """Motion labels, FIERY's future instance segmentation: (T, H, W) int16,
     1 + the index of the vehicle whose box covers each BEV cell centre at
     keyframes kf, ..., kf + F, all in the ego frame of kf; 0 = no vehicle. The
     ids follow each vehicle over time."""
-    pose, times = ego_pose(scene, kf * cfg.keyframe_dt), (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
+    pose = ego_pose(scene, kf * cfg.keyframe_dt)
+    times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
     cells = voxel_centers(cfg)[cfg.ground_layer + 1] @ pose[:3, :3].T + pose[:3, 3]  # (H, W, 3) world, 0.5 m up
     return np.stack([box_ids(scene, t, cells, scene.box_class == VEHICLE) for t in times]).astype(np.int16)
 
 
-def depth_targets(points: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarray, cfg: Config) -> np.ndarray:
+def depth_targets(points, intrinsics, cam2ego, cfg: Config):
     """Targets of monocular depth pre-training, as BEVDepth supervises depth: LiDAR points (P, 3) in the ego
     frame, projected into every camera -> (N, h, w) int8, per feature cell the depth bin of its nearest return,
     -1 where no return falls or the nearest is outside the bins. Cell j holds the pixels u in [s j - 1/2,
     s j + s - 1/2) (s = FEATURE_STRIDE, pixel centres at integers)."""
-    (h, w), (d0, _, step) = cfg.feature_size, cfg.depth_bins
+    h, w = cfg.feature_size
+    d0, _, step = cfg.depth_bins
     out = np.full((len(intrinsics), h * w), np.inf)
     for n, (intr, c2e) in enumerate(zip(intrinsics, cam2ego)):
         p = (points - c2e[:3, 3]) @ c2e[:3, :3]  # (P, 3) in the camera frame: R^T (p - t)
         p = p[p[:, 2] > 1e-3]
         u, v = (p @ intr.T)[:, :2].T / p[:, 2]
-        j, i = np.floor((u + 0.5) / FEATURE_STRIDE).astype(int), np.floor((v + 0.5) / FEATURE_STRIDE).astype(int)
+        j = np.floor((u + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell of each pixel
+        i = np.floor((v + 0.5) / FEATURE_STRIDE).astype(int)
         inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
         np.minimum.at(out[n], i[inside] * w + j[inside], p[inside, 2])  # the nearest return of every cell
     bins = np.floor((out - d0) / step)
@@ -728,54 +862,68 @@ def depth_targets(points: np.ndarray, intrinsics: np.ndarray, cam2ego: np.ndarra
 # pool is the largest, as in practice (image-LiDAR pairs are free, 3D labels
 # are not).
 
-LABELS = ("occupancy", "semantic", "moving", "boxes", "motion")
+LABELS = ("occupancy", "seen_free", "semantic", "moving", "boxes", "motion")
 MAX_BOXES = 32  # boxes per sample are padded with NaN rows to this many
 
 
-def scene_seeds(cfg: Config, pool: str) -> list:
+def scene_seeds(cfg: Config, pool):
     """Disjoint scene seeds for the pools 'pretrain', 'labelled' and 'eval'."""
     offset = dict(pretrain=0, labelled=100_000, eval=200_000)[pool]
     return [cfg.seed * 1_000_000 + offset + i for i in range(getattr(cfg, f"{pool}_scenes"))]
 
 
-def scene_samples(cfg: Config, seed: int, labels=LABELS) -> dict:
+def scene_samples(cfg: Config, seed, labels=LABELS):
     """Every keyframe of the scene `seed`, stacked: images (S, 1 + h, N, 3,
     Hi, Wi) uint8 of keyframes kf-h .. kf (h = history_frames), past2now (S, h,
     4, 4) from the ego frame of each past keyframe to that of kf, intrinsics
     (S, N, 3, 3), cam2ego (S, N, 4, 4), and the labels asked for: occupancy
-    (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving (S, T, D, H, W)
+    (S, T, D, H, W) bool, seen_free (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving (S, T, D, H, W)
     bool, boxes (S, MAX_BOXES, 9) NaN-padded, motion (S, T, H, W) int16,
     lidar_depth (S, N, h, w) int8 (see depth_targets)."""
-    scene, cache, out, h = make_scene(cfg, seed), {}, {}, cfg.history_frames
+    scene = make_scene(cfg, seed)
+    cache = {}  # LiDAR sweeps, cast once for all the labels of the scene
+    h = cfg.history_frames
     frames = {kf: render_frame(scene, kf, cfg, lidar=False) for kf in range(-h, cfg.keyframes_per_scene)}  # past too
-    own_sweep = lambda kf: fuse_lidar(scene, kf, cfg, 1, cache=cache)  # the keyframe's own sweep (nothing to move)
-    make = dict(  # every label, as a function of the keyframe
-        occupancy=lambda kf: occupancy_targets(scene, kf, cfg, cache),
-        semantic=lambda kf: semantic_targets(scene, kf, cfg).astype(np.int8),
-        moving=lambda kf: moving_masks(scene, kf, cfg),
-        motion=lambda kf: vehicle_footprints(scene, kf, cfg),
-        lidar_depth=lambda kf: depth_targets(own_sweep(kf), frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg),
-        boxes=lambda kf: pad_boxes(vehicle_boxes(scene, kf, cfg)),
-    )
+
+    def label(name, kf):
+        """The label `name` of keyframe kf."""
+        if name == "occupancy":
+            return occupancy_targets(scene, kf, cfg, cache)
+        if name == "seen_free":
+            return seen_free(scene, kf, cfg, cache)
+        if name == "semantic":
+            return semantic_targets(scene, kf, cfg).astype(np.int8)
+        if name == "moving":
+            return moving_masks(scene, kf, cfg)
+        if name == "motion":
+            return vehicle_footprints(scene, kf, cfg)
+        if name == "boxes":
+            return pad_boxes(vehicle_boxes(scene, kf, cfg))
+        if name == "lidar_depth":
+            own_sweep = fuse_lidar(scene, kf, cfg, 1, cache=cache)  # the keyframe's own sweep (nothing to move)
+            return depth_targets(own_sweep, frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg)
+        raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
+
+    out = {}
     for kf in range(cfg.keyframes_per_scene):
         images = np.stack([frames[kf - j]["images"] for j in range(h, -1, -1)])  # (1 + h, N, 3, Hi, Wi), oldest first
         world2now = np.linalg.inv(frames[kf]["ego2world"])
         past2now = np.array([world2now @ frames[kf - j]["ego2world"] for j in range(h, 0, -1)]).reshape(h, 4, 4)
         sample = dict(images=np.round(images * 255).astype(np.uint8), past2now=past2now.astype(np.float32))
         sample.update(intrinsics=frames[kf]["intrinsics"], cam2ego=frames[kf]["cam2ego"], scene=seed, keyframe=kf)
-        sample.update({name: make[name](kf) for name in labels})
+        sample.update({name: label(name, kf) for name in labels})
         for k, v in sample.items():
             out.setdefault(k, []).append(v)
     return {k: np.stack(v) for k, v in out.items()}
 
 
-def pad_boxes(boxes: np.ndarray) -> np.ndarray:
+def pad_boxes(boxes):
     """(M, 9) -> (MAX_BOXES, 9) float32, NaN rows after the boxes (the first MAX_BOXES)."""
     boxes = boxes[:MAX_BOXES].astype(np.float32)
     return np.pad(boxes, ((0, MAX_BOXES - len(boxes)), (0, 0)), constant_values=np.nan)
 
 
-def build_dataset(cfg: Config, seeds, labels=LABELS, workers: int = 0) -> dict:
+def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0):
     """The samples of all scenes in `seeds`, concatenated (see scene_samples).
     workers > 1 renders scenes in parallel processes (same result)."""
     seeds = list(seeds)
@@ -790,7 +938,7 @@ def build_dataset(cfg: Config, seeds, labels=LABELS, workers: int = 0) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def subset(data: dict, fraction: float) -> dict:
+def subset(data, fraction):
     """The samples of the first ceil(fraction * scenes) scenes: a label
     fraction is taken by scene, never by frame."""
     scenes = list(dict.fromkeys(data["scene"].tolist()))
@@ -798,7 +946,7 @@ def subset(data: dict, fraction: float) -> dict:
     return {k: v[keep] for k, v in data.items()}
 
 
-def write_atomic(path: str, write):
+def write_atomic(path, write):
     """Write a file whole or not at all: write(a temporary path beside it), then rename it to `path`."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     root, ext = os.path.splitext(path)
@@ -818,20 +966,24 @@ FIELDS = tuple(Config.__annotations__)
 DATA_FIELDS = FIELDS[: FIELDS.index("depth_bins")]  # the fields the data depend on: grid, time, sensors (and world)
 
 
-def make_data_tiny(path: str, cfg: Config | None = None):
+def make_data_tiny(path, cfg=None):
     """Write data_tiny/scenes.npz for the scenes TINY_SEEDS."""
     cfg = cfg or Config()
     data = build_dataset(cfg, TINY_SEEDS)
     frames = [render_frame(make_scene(cfg, int(s)), int(kf), cfg) for s, kf in zip(data["scene"], data["keyframe"])]
     data.update({k: np.stack([f[k] for f in frames]) for k in ("depth", "ego2world")})
     data.update({k: np.concatenate([f[k] for f in frames]) for k in ("lidar", "lidar_labels")})
-    data["depth"], data["lidar_labels"] = data["depth"].astype(np.float16), data["lidar_labels"].astype(np.int8)
+    data["depth"] = data["depth"].astype(np.float16)
+    data["lidar_labels"] = data["lidar_labels"].astype(np.int8)
     data["lidar_count"] = np.array([len(f["lidar"]) for f in frames])
     data["config"] = json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS})
     write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
 
 
-def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data_tiny")) -> dict:
+DATA_TINY = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data_tiny")
+
+
+def load_data_tiny(path=DATA_TINY):
     """Read data_tiny/scenes.npz; a missing, corrupt or outdated file raises
     an error that says how to regenerate it."""
     fix = f"regenerate it with `python uniworld.py --make-data {path}`"
@@ -854,7 +1006,7 @@ def load_data_tiny(path: str = os.path.join(os.path.dirname(os.path.abspath(__fi
 INPUTS = ("images", "intrinsics", "cam2ego", "past2now")  # what the model sees of a sample
 
 
-def to_device(data: dict, idx, device, keys=INPUTS):
+def to_device(data, idx, device, keys=INPUTS):
     """Samples idx of `data` as tensors; images become float in [0, 1]. The
     arrays are copied into torch's own (64-byte aligned) memory: results of
     vectorised kernels must not depend on where NumPy happened to put a batch."""
@@ -875,7 +1027,7 @@ def to_device(data: dict, idx, device, keys=INPUTS):
 # puts its own small head on it.
 
 
-def frustum_points(cfg: Config, intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+def frustum_points(cfg: Config, intrinsics, cam2ego):
     """Ego-frame 3D point of every feature cell and depth bin.
 
     intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4) -> (..., N, Dd, h, w, 3).
@@ -889,7 +1041,8 @@ def frustum_points(cfg: Config, intrinsics: torch.Tensor, cam2ego: torch.Tensor)
     if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape[-2:] != (4, 4) or intrinsics.shape[:-2] != cam2ego.shape[:-2]:
         got = f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
         raise ValueError(f"frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; {got}")
-    s, (h, w) = FEATURE_STRIDE, cfg.feature_size
+    s = FEATURE_STRIDE
+    h, w = cfg.feature_size
     like = dict(device=intrinsics.device, dtype=intrinsics.dtype)
     depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins, **like) + 0.5) * cfg.depth_bins[2]  # (Dd,)
     centre = lambda n: s * torch.arange(n, **like) + (s - 1) / 2  # of the cells' pixels, along one axis
@@ -901,7 +1054,7 @@ def frustum_points(cfg: Config, intrinsics: torch.Tensor, cam2ego: torch.Tensor)
     return rotated + cam2ego[..., None, None, None, :3, 3]  # ego frame
 
 
-def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Tensor:
+def splat(features, points, cfg: Config):
     """Sum features (B, P, C) lying at ego points (B, P, 3) into BEV cells.
 
     Floor indexing on x and y; points outside the grid on any axis (z too) are
@@ -913,7 +1066,8 @@ def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Te
     if features.dim() != 3 or points.shape != (*features.shape[:2], 3):
         got = f"got features {tuple(features.shape)} and points {tuple(points.shape)}"
         raise ValueError(f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; {got}")
-    (B, _, C), (D, H, W) = features.shape, cfg.grid_shape
+    B, _, C = features.shape
+    D, H, W = cfg.grid_shape
     lo, size = (torch.tensor(x, device=points.device, dtype=points.dtype) for x in (cfg.pc_range[:3], cfg.voxel_size))
     idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
     inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
@@ -923,7 +1077,7 @@ def splat(features: torch.Tensor, points: torch.Tensor, cfg: Config) -> torch.Te
     return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
 
 
-def warp_bev(bev: torch.Tensor, past2now: torch.Tensor, cfg: Config) -> torch.Tensor:
+def warp_bev(bev, past2now, cfg: Config):
     """Align BEV features (B, C, H, W) of a past keyframe, in that keyframe's ego
     frame, to the current ego frame. past2now (B, 4, 4) maps a point of the past
     ego frame to the current one, so the value at every current cell centre p
@@ -944,7 +1098,7 @@ def warp_bev(bev: torch.Tensor, past2now: torch.Tensor, cfg: Config) -> torch.Te
     return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C, H, W)
 
 
-def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config) -> torch.Tensor:
+def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     """The LSS view transform: depth logits (B, N, Dd, h, w) and context features (B, N, C, h, w) of every
     camera -> BEV features (B, C, H, W). Each feature goes to every depth bin along its cell's ray, weighted by
     the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
@@ -971,7 +1125,8 @@ class ImageEncoder(nn.Module):
         c = cfg.image_channels
         trunk = [conv_bn(3, c // 2, 2), conv_bn(c // 2, c, 2), conv_bn(c, c), conv_bn(c, c, dilation=2)]
         self.trunk = nn.Sequential(*trunk, conv_bn(c, c, dilation=4))
-        self.head, self.num_bins = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1), cfg.num_depth_bins
+        self.head = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1)
+        self.num_bins = cfg.num_depth_bins
 
     def forward(self, x):
         out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
@@ -986,7 +1141,8 @@ class BEVEncoder(nn.Module):
 
     def __init__(self, cfg: Config):
         super().__init__()
-        c, c_out = cfg.bev_width, cfg.bev_channels
+        c = cfg.bev_width
+        c_out = cfg.bev_channels
         self.inp = conv_bn((1 + cfg.history_frames) * cfg.context_channels + 2, c)  # every keyframe + (x, y)
         self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
@@ -1007,14 +1163,17 @@ class Encoder(nn.Module):
     """Image encoder + LSS view transform + BEV encoder: the part pre-training
     trains and fine-tuning inherits. images (B, 1 + h, N, 3, Hi, Wi) of
     keyframes t-h .. t, intrinsics (B, N, 3, 3), cam2ego (B, N, 4, 4), past2now
-    (B, h, 4, 4) -> BEV features (B, C' * D, H, W). Every keyframe is lifted
+    (B, h, 4, 4) -> BEV features (B, C' * D, H, W), and the current keyframe's
+    depth logits (B*N, Dd, h, w) (for depth supervision). Every keyframe is lifted
     and splatted on its own; the past BEVs are warped into the current ego
     frame and concatenated with the current one (BEVDet4D's align-and-concat),
     so the BEV encoder sees where things were and where they are now."""
 
     def __init__(self, cfg: Config):
         super().__init__()
-        self.cfg, self.image_encoder, self.bev_encoder = cfg, ImageEncoder(cfg), BEVEncoder(cfg)
+        self.cfg = cfg
+        self.image_encoder = ImageEncoder(cfg)
+        self.bev_encoder = BEVEncoder(cfg)
         # The BEV cells' (x, y) centres, scaled to [-1, 1], as two extra input channels: a fixed positional
         # encoding (BEVFormer learns one), so that the encoder can tell near from far and ahead from behind.
         _, H, W = cfg.grid_shape
@@ -1022,13 +1181,17 @@ class Encoder(nn.Module):
         self.register_buffer("bev_coords", torch.stack([x, y])[None], persistent=False)  # (1, 2, H, W)
 
     def frame_bev(self, images, intrinsics, cam2ego):
-        """One keyframe's six images (B, N, 3, Hi, Wi) -> its BEV features (B, C, H, W), in its own ego frame."""
+        """One keyframe's six images (B, N, 3, Hi, Wi) -> its BEV features (B, C, H, W), in its own ego frame,
+        and the cameras' depth logits (B*N, Dd, h, w)."""
         cameras = lambda x: x.unflatten(0, images.shape[:2])  # (B*N, ...) -> (B, N, ...)
         depth_logits, context = self.image_encoder(images.flatten(0, 1))  # (B*N, Dd, h, w), (B*N, C, h, w)
-        return lift_splat(cameras(depth_logits), cameras(context), intrinsics, cam2ego, self.cfg)  # (B, C, H, W)
+        bev = lift_splat(cameras(depth_logits), cameras(context), intrinsics, cam2ego, self.cfg)  # (B, C, H, W)
+        return bev, depth_logits
 
     def forward(self, images, intrinsics, cam2ego, past2now):
-        cfg, h, (B, frames) = self.cfg, self.cfg.history_frames, images.shape[:2]
+        cfg = self.cfg
+        h = cfg.history_frames
+        B, frames = images.shape[:2]
         shapes = dict(images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4))
         shapes["past2now"] = (frames - 1, 4, 4)
         for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
@@ -1037,37 +1200,85 @@ class Encoder(nn.Module):
                 raise ValueError(f"{name}: expected shape (B, {expected}), got {tuple(x.shape)}")
         if frames < 1 + h:
             raise ValueError(f"images hold {frames} keyframe(s) per sample; history_frames = {h} needs {1 + h}")
-        images, past2now = images[:, frames - 1 - h :], past2now[:, frames - 1 - h :]  # the latest 1 + h keyframes
+        images = images[:, frames - 1 - h :]  # the latest 1 + h keyframes
+        past2now = past2now[:, frames - 1 - h :]
         if cfg.blind:
             images = torch.zeros_like(images)
-        bev = self.frame_bev(images[:, -1], intrinsics, cam2ego)  # (B, C, H, W), now
+        bev, depth_logits = self.frame_bev(images[:, -1], intrinsics, cam2ego)  # (B, C, H, W), now
         if h:
             with torch.no_grad():  # past keyframes run without gradient, as in BEVDet4D: a quarter of the step's time
                 rig = [x.repeat_interleave(h, 0) for x in (intrinsics, cam2ego)]  # each sample's rig once per frame
-                past = self.frame_bev(images[:, :-1].flatten(0, 1), *rig)  # (B*h, C, H, W), each in its ego frame
+                past = self.frame_bev(images[:, :-1].flatten(0, 1), *rig)[0]  # (B*h, C, H, W), each in its ego frame
                 past = warp_bev(past, past2now.flatten(0, 1), cfg).unflatten(0, (B, h)).flatten(1, 2)  # (B, h*C, H, W)
             bev = torch.cat([past, bev], 1)  # (B, (h + 1) C, H, W), oldest first
         bev = torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1)  # (B, (h + 1) C + 2, H, W)
-        return self.bev_encoder(bev)  # (B, C' * D, H, W)
+        return self.bev_encoder(bev), depth_logits  # (B, C' * D, H, W), (B*N, Dd, h, w) of the current keyframe
+
+
+def carry(prob, motion, k, max_shift):
+    """Occupancy probabilities (B, D, H, W) carried k keyframes on by a motion
+    field (B, Ky * Kx, H, W): for every displacement (dy, dx) per keyframe with
+    |dx| <= max_shift[0], |dy| <= max_shift[1] (Kx = 2 max_shift[0] + 1,
+    likewise Ky), in row-major order, the probability that a cell's content
+    moves that way. Each cell's content goes to the cell k (dy, dx) away,
+    weighted by that probability: F.fold sums the shifted copies (it is
+    col2im with dilation k). Content carried off the grid is lost."""
+    rx, ry = max_shift
+    B, D, H, W = prob.shape
+    cols = (prob[:, :, None] * motion[:, None]).reshape(B, -1, H * W)  # (B, D * Ky * Kx, H * W)
+    return F.fold(cols, (H, W), (2 * ry + 1, 2 * rx + 1), dilation=k, padding=(ry * k, rx * k))  # (B, D, H, W)
 
 
 class OccupancyDecoder(nn.Module):
     """BEV (B, C' * D, H, W) -> (B, T, D, H, W) logits: reshape the channels
     into height (C = C' * D, paper Sec. 3.1.1), two 3x3x3 convolutions, then a
-    per-voxel MLP. Used only in pre-training."""
+    per-voxel MLP to T logit volumes. Used only in pre-training.
+
+    With cfg.carry (the toy's addition, see the README) the future is the
+    present moved: a 1x1 convolution of the BEV gives every cell a distribution
+    over displacements per keyframe (a motion field), the predicted present is
+    carried by it to each horizon, and the MLP's future outputs add what motion
+    does not explain (a wall coming into view). The static street then costs the
+    future outputs nothing, and the gradient that moves a car reaches the motion
+    field, and through it the BEV features, which fine-tuning inherits."""
 
     def __init__(self, cfg: Config):
         super().__init__()
-        c, self.D, T = cfg.decoder_channels, cfg.grid_shape[0], 1 + cfg.future_frames
+        c = cfg.decoder_channels
+        self.D = cfg.grid_shape[0]
+        T = 1 + cfg.future_frames
+        self.cfg = cfg
         self.convs = nn.Sequential(conv_bn(c, 2 * c, dims=3), conv_bn(2 * c, 2 * c, dims=3))
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
+        rx, ry = cfg.max_shift
+        shifts = (2 * rx + 1) * (2 * ry + 1)
+        self.motion = nn.Conv2d(cfg.bev_channels, shifts, 1)  # logits of the displacements, per BEV cell
+        nn.init.zeros_(self.motion.weight)
+        with torch.no_grad():  # at the start every cell stays where it is with probability 1/2
+            self.motion.bias.zero_()
+            self.motion.bias[shifts // 2] = math.log(max(shifts - 1, 1))
+
+    def motion_field(self, bev):
+        """BEV (B, C' * D, H, W) -> the probability of every displacement per keyframe (B, Ky * Kx, H, W)."""
+        return self.motion(bev).softmax(1)
 
     def forward(self, bev):
         B, C, H, W = bev.shape
         x = bev.view(B, C // self.D, self.D, H, W)  # (B, C', D, H, W)
         # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
         x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
-        return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
+        out = self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
+        if not self.cfg.carry:
+            return out
+        now = torch.sigmoid(out[:, 0])  # (B, D, H, W)
+        motion = self.motion_field(bev)  # (B, Ky * Kx, H, W)
+        ground = self.cfg.ground_layer + 1  # the ground layer stays where it is: it does not move
+        future = []
+        for k in range(1, out.shape[1]):
+            above = carry(now[:, ground:], motion, k, self.cfg.max_shift)  # (B, D - ground, H, W)
+            carried = torch.cat([now[:, :ground], above], 1).clamp(1e-4, 1 - 1e-4)  # (B, D, H, W)
+            future.append(torch.logit(carried) + out[:, k])
+        return torch.cat([out[:, :1], torch.stack(future, 1)], 1)  # (B, T, D, H, W)
 
 
 # The downstream heads: one 3x3 convolution and a 1x1 to the task's channels, on the BEV features.
@@ -1080,7 +1291,7 @@ class OccupancyDecoder(nn.Module):
 TASKS = ("semantic", "detection", "motion")
 
 
-def head_channels(task: str, cfg: Config) -> int:
+def head_channels(task, cfg: Config):
     return {"semantic": len(CLASSES) * cfg.grid_shape[0], "detection": 11, "motion": 3 * cfg.future_frames + 4}[task]
 
 
@@ -1091,33 +1302,40 @@ class UniWorld(nn.Module):
     is the occupancy decoder, out (B, T, D, H, W) logits; otherwise a downstream
     model with that task's head, out (B, head_channels, H, W)."""
 
-    def __init__(self, cfg: Config, task: str | None = None):
+    def __init__(self, cfg: Config, task=None):
         super().__init__()
         if task not in (None, *TASKS):
             raise ValueError(f"task = {task!r}: choose one of {TASKS} (or None for the pre-training model)")
-        self.cfg, self.task = cfg, task
-        self.encoder, c = Encoder(cfg), cfg.bev_channels
-        head = lambda: nn.Sequential(conv_bn(c, c), nn.Conv2d(c, head_channels(task, cfg), 1))  # a task's head
-        self.head = OccupancyDecoder(cfg) if task is None else head()
+        self.cfg = cfg
+        self.task = task
+        self.encoder = Encoder(cfg)
+        c = cfg.bev_channels
+        if task is None:
+            self.head = OccupancyDecoder(cfg)
+        else:  # a task's head
+            self.head = nn.Sequential(conv_bn(c, c), nn.Conv2d(c, head_channels(task, cfg), 1))
         if task in ("detection", "motion"):  # start the heatmaps (and vehicle cells) at p ~ 0.1, CenterNet's prior
             nn.init.constant_(self.head[-1].bias[: 1 if task == "detection" else 2 + cfg.future_frames], -2.2)
 
-    def forward(self, batch: dict):
+    def forward(self, batch):
         """batch: the INPUTS of a sample (see Encoder) -> the head's output."""
-        return self.head(self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"]))
+        bev, _ = self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"])
+        return self.head(bev)
 
 
 # ---- 7. Loss ----------------------------------------------------------------
 
 
-def focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0) -> torch.Tensor:
+def focal_loss(logits, targets, alpha=0.25, gamma=2.0, weight=None):
     """Binary focal loss, paper Eq. 1, averaged over frames and voxels:
 
-        loss = -1/(m n) sum_i sum_j alpha_t (1 - p_t)^gamma log(p_t),
+        loss = -1/(m n) sum_i sum_j w_ij alpha_t (1 - p_t)^gamma log(p_t),
 
     p_t = p and alpha_t = alpha where the voxel is occupied, p_t = 1 - p and
     alpha_t = 1 - alpha where it is empty. log(p_t) is computed from the
-    logits (as -BCE-with-logits), so it stays finite for any logit.
+    logits (as -BCE-with-logits), so it stays finite for any logit. w is
+    `weight` (broadcast against the logits), 1 everywhere in Eq. 1; pretrain
+    gives the voxels that change because something moved more (dynamic_voxels).
 
     The paper prints alpha = 2 and gamma = 0.25. With alpha_t = 1 - alpha that
     gives every empty voxel the weight -1: the loss is then maximised, not
@@ -1125,24 +1343,25 @@ def focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float = 0.25,
     values are swapped from Lin et al.'s alpha = 0.25, gamma = 2, which the
     authors' code uses, and so does this one. Config refuses an alpha outside
     [0, 1]; this function computes the formula for any alpha, which is how
-    `--experiment loss` shows the printed values running away.
+    notebook 04 shows the printed values running away.
     """
     if logits.shape != targets.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and targets {tuple(targets.shape)} must have the same shape")
     targets = targets.to(logits.dtype)
     log_pt = -F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
-    return -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt).mean()
+    loss = -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt)
+    return (loss if weight is None else loss * weight).mean()
 
 
-def class_weights(semantic: np.ndarray) -> torch.Tensor:
+def class_weights(semantic):
     """Cross-entropy weights 1 / sqrt(class frequency), normalised so that
     the most frequent class (empty) weighs 1: rare classes still get learnt."""
     freq = np.bincount(semantic.ravel().astype(np.int64), minlength=len(CLASSES)) + 1.0
     return torch.tensor((freq.max() / freq) ** 0.5, dtype=torch.float32)
 
 
-def semantic_logits(out: torch.Tensor) -> torch.Tensor:
+def semantic_logits(out):
     """The semantic head's (B, K * D, H, W) output read as (B, K, D, H, W) class logits."""
     B, _, H, W = out.shape
     return out.view(B, len(CLASSES), -1, H, W)
@@ -1152,21 +1371,24 @@ def semantic_logits(out: torch.Tensor) -> torch.Tensor:
 # (a Gaussian around its centre cell), and its box is regressed at that cell.
 
 
-def gaussian(ix: int, iy: int, H: int, W: int) -> np.ndarray:
+def gaussian(ix, iy, H, W):
     """(H, W): a Gaussian bump of sigma 1 cell, exactly 1 at cell (iy, ix): one object centre on a heatmap."""
     yy, xx = np.mgrid[:H, :W]
     return np.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / 2.0)
 
 
-def detection_targets(boxes: np.ndarray, cfg: Config):
+def detection_targets(boxes, cfg: Config):
     """Boxes (B, M, 9) NaN-padded -> heatmap (B, H, W), regression targets
     (B, 10, H, W) in the head's channel order without the heatmap, and a mask
     (B, H, W) of the centre cells where the regression is trained."""
-    B, (_, H, W) = len(boxes), cfg.grid_shape
-    heat, reg, mask = np.zeros((B, H, W), np.float32), np.zeros((B, 10, H, W), np.float32), np.zeros((B, H, W), bool)
+    B = len(boxes)
+    _, H, W = cfg.grid_shape
+    heat = np.zeros((B, H, W), np.float32)
+    reg = np.zeros((B, 10, H, W), np.float32)
+    mask = np.zeros((B, H, W), bool)
     for b in range(B):
         for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
-            fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
+            fx, fy = ((x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1])
             ix, iy = math.floor(fx), math.floor(fy)
             heat[b] = np.maximum(heat[b], gaussian(ix, iy, H, W))
             size = np.log([length, width, height])
@@ -1175,7 +1397,7 @@ def detection_targets(boxes: np.ndarray, cfg: Config):
     return heat, reg, mask
 
 
-def heatmap_focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor:
+def heatmap_focal_loss(logits, heat):
     """CenterNet's variant of the focal loss (gamma = 2) for Gaussian heatmaps:
     centre cells (heat = 1) are positives, the others negatives whose weight
     (1 - heat)^4 shrinks near a centre. Normalised by the number of centres."""
@@ -1186,7 +1408,7 @@ def heatmap_focal_loss(logits: torch.Tensor, heat: torch.Tensor) -> torch.Tensor
     return loss / pos.sum().clamp(min=1.0)
 
 
-def detection_loss(out: torch.Tensor, boxes: np.ndarray, cfg: Config) -> torch.Tensor:
+def detection_loss(out, boxes, cfg: Config):
     """Heatmap focal loss plus L1 on the regression at the centre cells; out (B, 11, H, W)."""
     heat, reg, mask = (torch.tensor(a, device=out.device) for a in detection_targets(boxes, cfg))
     reg_loss = F.l1_loss(out[:, 1:].permute(0, 2, 3, 1)[mask], reg.permute(0, 2, 3, 1)[mask]) if mask.any() else 0.0
@@ -1197,12 +1419,14 @@ def detection_loss(out: torch.Tensor, boxes: np.ndarray, cfg: Config) -> torch.T
 # from every covered cell the offset to that centre, so that a cell at +1.5 s can be given to a vehicle seen now.
 
 
-def motion_targets(ids: np.ndarray):
+def motion_targets(ids):
     """Instance ids (B, T, H, W) -> vehicle occupancy (B, T, H, W), the heatmap of the vehicles' centres now
     (B, H, W), the offsets (B, T, 2, H, W) in cells from every cell of a vehicle to its centre now (the mean of its
     cells now), and where those apply (B, T, H, W): the cells of the vehicles that are there now."""
-    (B, T, H, W), (yy, xx) = ids.shape, np.mgrid[: ids.shape[2], : ids.shape[3]]
-    heat, valid = np.zeros((B, H, W), np.float32), np.zeros(ids.shape, bool)
+    B, T, H, W = ids.shape
+    yy, xx = np.mgrid[:H, :W]
+    heat = np.zeros((B, H, W), np.float32)
+    valid = np.zeros(ids.shape, bool)
     offset = np.zeros((B, T, 2, H, W), np.float32)
     for b in range(B):
         for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
@@ -1215,7 +1439,7 @@ def motion_targets(ids: np.ndarray):
     return ids > 0, heat, offset, valid
 
 
-def motion_loss(out: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
+def motion_loss(out, ids):
     """BCE on vehicle occupancy per horizon (vehicle cells weigh 2, as FIERY's), the heatmap focal loss on the
     centres now, and L1 on the offsets, weighted 0.1; out (B, 3T + 1, H, W)."""
     T = ids.shape[1]
@@ -1227,7 +1451,7 @@ def motion_loss(out: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
     return seg + heatmap_focal_loss(out[:, T], heat) + 0.1 * reg  # offsets of up to ~10 cells: 0.1 keeps them in scale
 
 
-def depth_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def depth_loss(logits, target):
     """Cross-entropy of depth logits (B*N, Dd, h, w) against the bins of the LiDAR returns (B*N, h, w), averaged
     over the cells that have a return; a cell without one (-1) contributes nothing."""
     return F.cross_entropy(logits, target.long(), ignore_index=-1)
@@ -1241,13 +1465,16 @@ def depth_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 # loop with a freshly initialised encoder.
 
 
-def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="train", log_every=25, on_step=None):
+def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", log_every=25):
     """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
     cfg.batch_size samples, in shuffled epochs. Returns the loss history."""
     model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
-    gen, n, history, start = np.random.default_rng(cfg.seed), len(data["images"]), [], time.time()
+    gen = np.random.default_rng(cfg.seed)
+    n = len(data["images"])
+    history = []
+    start = time.time()
     order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size // n + 1)])  # shuffled epochs
     for step in range(steps):
         loss = loss_fn(model, data, np.sort(order[step * cfg.batch_size : (step + 1) * cfg.batch_size]))
@@ -1256,11 +1483,9 @@ def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="tra
         opt.step()
         sched.step()
         history.append(loss.item())
-        if on_step:
-            on_step(step + 1, model)
-            model.train()
         if log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
-            loss_avg, seconds = np.mean(history[-log_every:]), time.time() - start
+            loss_avg = np.mean(history[-log_every:])
+            seconds = time.time() - start
             print(f"  {name} step {step + 1:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
     return history
 
@@ -1268,40 +1493,69 @@ def train(model, loss_fn, data, steps: int, cfg: Config, device="cpu", name="tra
 OBJECTIVES = ("4d", "3d", "depth")
 
 
-def pretrain(cfg: Config, data: dict, device="cpu", steps=None, objective="4d", init=None, loss=None, log_every=25):
+def pretraining_labels(cfg: Config, objective):
+    """The label-free targets an objective trains on, besides the images."""
+    if objective == "depth":
+        return ("lidar_depth",)
+    dynamic = ("seen_free",) if objective == "4d" and cfg.dynamic_weight > 1 else ()
+    return ("occupancy",) + dynamic + ("lidar_depth",) * (cfg.depth_weight > 0)
+
+
+def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=None, loss=None, log_every=25):
     """Label-free pre-training. objective "4d": occupancy now and at the F
     next keyframes (paper Sec. 3.1.2, Eq. 1); "3d": the current occupancy only
     (Occ-BEV, the paper's UniWorld-3D); "depth": each camera's depth bins
     against its projected LiDAR (monocular depth pre-training, as DD3D;
-    supervised as BEVDepth does), which trains the image encoder alone. `init`:
-    an encoder state to start from; `loss(logits, targets)` replaces the focal
-    loss. Returns the model and its loss history."""
+    supervised as BEVDepth does), which trains the image encoder alone. The
+    occupancy objectives add that depth loss, weighted cfg.depth_weight, and
+    "4d" weights the voxels that change because something moved by
+    cfg.dynamic_weight. `init`: an encoder state to start from; `loss(logits,
+    targets, weight=)` replaces the focal loss. Returns the model and its loss
+    history."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective = {objective!r}: choose one of {OBJECTIVES}")
+    if objective == "3d":  # the present alone: nothing to carry (the same weights, one branch fewer to compute)
+        cfg = dataclasses.replace(cfg, carry=False)
     torch.manual_seed(cfg.seed)  # weight init; scenes and batches draw from their own generators, seeded by cfg.seed
-    model, device, T = UniWorld(cfg), torch.device(device), 1 if objective == "3d" else 1 + cfg.future_frames
+    model = UniWorld(cfg)
+    device = torch.device(device)
+    T = 1 if objective == "3d" else 1 + cfg.future_frames  # volumes supervised
     if init is not None:
         load_state(model.encoder, init, "encoder")
-    loss = loss or (lambda x, y: focal_loss(x, y, cfg.focal_alpha, cfg.focal_gamma))
-    target = "lidar_depth" if objective == "depth" else "occupancy"
+    loss = loss or functools.partial(focal_loss, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma)
+    needs = pretraining_labels(cfg, objective)
+    missing = [k for k in needs if k not in data]
+    if missing:
+        raise ValueError(f"pretrain {objective}: the data has no {missing}; build it with these labels (LABELS)")
 
     def loss_fn(model, data, idx):
-        batch = to_device(data, idx, device, INPUTS + (target,))
+        batch = to_device(data, idx, device, INPUTS + needs)
         if objective == "depth":  # the current keyframe's images, each on its own
             logits = model.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
             return depth_loss(logits, batch["lidar_depth"].flatten(0, 1))
-        return loss(model(batch)[:, :T], batch["occupancy"][:, :T])  # (B, T, D, H, W)
+        inputs = [batch[k] for k in INPUTS]
+        bev, depth_logits = model.encoder(*inputs)  # (B, C' * D, H, W), (B*N, Dd, h, w)
+        logits = model.head(bev)[:, :T]  # (B, T, D, H, W)
+        occupancy = batch["occupancy"][:, :T]
+        weight = None
+        if "seen_free" in batch:
+            dynamic = dynamic_voxels(occupancy, batch["seen_free"][:, :T], cfg)  # (B, T, D, H, W)
+            weight = 1 + (cfg.dynamic_weight - 1) * dynamic.to(logits.dtype)
+        total = loss(logits, occupancy, weight=weight)
+        if "lidar_depth" in batch:
+            total = total + cfg.depth_weight * depth_loss(depth_logits, batch["lidar_depth"].flatten(0, 1))
+        return total
 
     steps = cfg.pretrain_steps if steps is None else steps
     return model, train(model, loss_fn, data, steps, cfg, device, f"pretrain {objective}", log_every)
 
 
-def finetune(cfg: Config, data: dict, task="semantic", init=None, device="cpu", steps=None, log_every=25, on_step=None):
+def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=None, log_every=25):
     """Fine-tune on a downstream task from scratch (init None) or from a
-    pre-trained encoder's state dict, `init`; on_step(step, model) is called
-    after every step. Returns the model and its loss history."""
+    pre-trained encoder's state dict, `init`. Returns the model and its loss history."""
     torch.manual_seed(cfg.seed + 1)  # the heads' (and scratch encoders') init
-    model, device = UniWorld(cfg, task), torch.device(device)
+    model = UniWorld(cfg, task)
+    device = torch.device(device)
     if init is not None:
         load_state(model.encoder, init, "encoder")
     weights = class_weights(data["semantic"]).to(device) if task == "semantic" else None
@@ -1318,10 +1572,10 @@ def finetune(cfg: Config, data: dict, task="semantic", init=None, device="cpu", 
 
     name = f"finetune {task} ({'scratch' if init is None else 'pre-trained'})"
     steps = cfg.finetune_steps if steps is None else steps
-    return model, train(model, loss_fn, data, steps, cfg, device, name, log_every, on_step)
+    return model, train(model, loss_fn, data, steps, cfg, device, name, log_every)
 
 
-def load_state(module: nn.Module, state: dict, what: str):
+def load_state(module, state, what):
     """load_state_dict, with an error that says which checkpoint does not fit (torch's message names the keys)."""
     try:
         module.load_state_dict(state)
@@ -1329,11 +1583,11 @@ def load_state(module: nn.Module, state: dict, what: str):
         raise ValueError(f"the {what} checkpoint does not fit this config (saved with another Config?): {e}") from None
 
 
-def save_checkpoint(model: nn.Module, cfg: Config, path: str):
+def save_checkpoint(model, cfg: Config, path):
     write_atomic(path, lambda p: torch.save({"config": dataclasses.asdict(cfg), "state": model.state_dict()}, p))
 
 
-def load_checkpoint(path: str, cfg: Config) -> UniWorld:
+def load_checkpoint(path, cfg: Config):
     """A pre-trained UniWorld from a file written by save_checkpoint; raises
     if it is not such a file or does not fit `cfg`."""
     try:
@@ -1348,7 +1602,7 @@ def load_checkpoint(path: str, cfg: Config) -> UniWorld:
     return model
 
 
-def encoder_state(model: nn.Module) -> dict:
+def encoder_state(model):
     """The weights that transfer: image encoder, view transform and BEV encoder."""
     return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
 
@@ -1364,7 +1618,7 @@ def predict(model, data, device="cpu", batch_size=8):
     return torch.cat([model(b).cpu() for b in batches])
 
 
-def iou(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
+def iou(pred, target, mask=None):
     """TP / (TP + FP + FN) summed over all samples (optionally only inside mask)."""
     if mask is not None:
         pred, target = pred & mask, target & mask
@@ -1372,7 +1626,7 @@ def iou(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) ->
     return float(np.sum(pred & target) / union) if union else float("nan")
 
 
-def occupancy_metrics(pred: np.ndarray, data: dict) -> dict:
+def occupancy_metrics(pred, data):
     """IoU and moving-object IoU per horizon of pred (S, T, D, H, W) against data's targets."""
     occ, mov = data["occupancy"], data["moving"]
     T = occ.shape[1]
@@ -1380,7 +1634,7 @@ def occupancy_metrics(pred: np.ndarray, data: dict) -> dict:
     return dict(iou=[iou(pred[:, k], occ[:, k]) for k in range(T)], iou_moving=iou_moving)
 
 
-def semantic_metrics(pred: np.ndarray, target: np.ndarray) -> dict:
+def semantic_metrics(pred, target):
     """Per-class IoU from the confusion matrix summed over the held-out set;
     mIoU averages the non-empty classes."""
     K = len(CLASSES)
@@ -1391,7 +1645,7 @@ def semantic_metrics(pred: np.ndarray, target: np.ndarray) -> dict:
     return dict(miou=float(np.mean(list(per_class.values()))), per_class_iou=per_class)
 
 
-def decode_boxes(out: torch.Tensor, cfg: Config, top_k: int = 30) -> list:
+def decode_boxes(out, cfg: Config, top_k=30):
     """Head output (B, 11, H, W) -> per sample an array (k, 10): the 9 box
     values and a score. Peaks are cells that are the maximum of their 3x3
     neighbourhood (the "NMS" of CenterPoint); the top_k scores are kept."""
@@ -1413,7 +1667,7 @@ def decode_boxes(out: torch.Tensor, cfg: Config, top_k: int = 30) -> list:
 DIST_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)  # nuScenes centre-distance thresholds, m; the TP errors use 2 m
 
 
-def match_boxes(preds: list, gts: list, threshold: float):
+def match_boxes(preds, gts, threshold):
     """Greedy matching as nuscenes-devkit's `accumulate`: the predictions of all
     samples in descending (score, position in the list) order, so of two equal
     scores the later prediction goes first; each takes the nearest (BEV centre
@@ -1423,7 +1677,9 @@ def match_boxes(preds: list, gts: list, threshold: float):
     # (sample, index) grows with the position in the flattened list, so it breaks ties as the devkit's index does
     order = sorted(((p[9], i, j) for i, ps in enumerate(preds) for j, p in enumerate(ps)), reverse=True)
     taken = [np.zeros(len(g), bool) for g in gts]
-    tp, scores, pairs = [], [], []
+    tp = []
+    scores = []
+    pairs = []
     for score, i, j in order:
         p, g = preds[i][j], gts[i]
         dist = np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])) if len(g) else np.array([np.inf])
@@ -1436,7 +1692,7 @@ def match_boxes(preds: list, gts: list, threshold: float):
     return np.array(tp, bool), np.array(scores, float), pairs
 
 
-def average_precision(tp: np.ndarray, num_gt: int, min_recall=0.1, min_precision=0.1) -> float:
+def average_precision(tp, num_gt, min_recall=0.1, min_precision=0.1):
     """nuScenes AP: precision interpolated at recalls 0, 0.01, ..., 1 (0 past
     the largest recall), the part above min_recall and min_precision averaged
     and rescaled so that a perfect detector scores 1."""
@@ -1448,7 +1704,7 @@ def average_precision(tp: np.ndarray, num_gt: int, min_recall=0.1, min_precision
     return float(prec.mean() / (1 - min_precision))
 
 
-def tp_errors(tp: np.ndarray, scores: np.ndarray, pairs: list, num_gt: int, min_recall=0.1) -> dict:
+def tp_errors(tp, scores, pairs, num_gt, min_recall=0.1):
     """nuScenes' TP errors (`accumulate` + `calc_tp`): each error's running mean
     over the TPs in score order, read off at the 101 recall points through the
     score reached there, and averaged over the recalls above min_recall up to
@@ -1463,7 +1719,8 @@ def tp_errors(tp: np.ndarray, scores: np.ndarray, pairs: list, num_gt: int, min_
     orientation = np.abs((p[:, 6] - g[:, 6] + np.pi) % (2 * np.pi) - np.pi)
     velocity = np.hypot(p[:, 7] - g[:, 7], p[:, 8] - g[:, 8])
     conf = np.interp(np.linspace(0, 1, 101), np.cumsum(tp) / num_gt, scores, right=0)  # score at each recall
-    first, reached = round(100 * min_recall) + 1, np.nonzero(conf)[0]
+    first = round(100 * min_recall) + 1
+    reached = np.nonzero(conf)[0]
     last = reached[-1] if len(reached) else 0
     out = {}
     for name, e in zip(names, (translation, scale, orientation, velocity)):
@@ -1473,7 +1730,7 @@ def tp_errors(tp: np.ndarray, scores: np.ndarray, pairs: list, num_gt: int, min_
     return out
 
 
-def detection_metrics(preds: list, gts: list) -> dict:
+def detection_metrics(preds, gts):
     """mAP over DIST_THRESHOLDS, the TP errors at 2 m, and NDS, as nuscenes-devkit
     computes them. The differences that remain: one class (vehicle), and no
     attribute error, so NDS = (5 mAP + sum of the four (1 - min(1, error))) / 9
@@ -1487,15 +1744,16 @@ def detection_metrics(preds: list, gts: list) -> dict:
     return dict(map=m_ap, nds=float(nds), ap={str(d): v for d, v in aps.items()}, **err)
 
 
-def decode_motion(out: torch.Tensor, min_score: float = 0.3) -> np.ndarray:
+def decode_motion(out, min_score=0.3, vehicle=0.5):
     """Motion head output (B, 3T + 1, H, W) -> instance ids (B, T, H, W). The centres now are the 3x3 peaks of
-    the heatmap above min_score; every cell with vehicle probability > 0.5 at a horizon goes to the centre
+    the heatmap above min_score; every cell with vehicle probability > `vehicle` at a horizon goes to the centre
     nearest to where its offset points; 0 where no centre was found. A vehicle that enters the grid later has no
     centre now, so its cells join the nearest vehicle that is there: unlike FIERY, which finds instances at every
     horizon, this decoding can only follow the vehicles seen now (perfect outputs score VPQ about 0.92, the
     oracle about 0.96)."""
-    T, (H, W) = (out.shape[1] - 1) // 3, out.shape[-2:]
-    occupied = torch.sigmoid(out[:, :T]) > 0.5  # (B, T, H, W)
+    T = (out.shape[1] - 1) // 3
+    H, W = out.shape[-2:]
+    occupied = torch.sigmoid(out[:, :T]) > vehicle  # (B, T, H, W)
     score = torch.sigmoid(out[:, T])
     peaks = (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]) & (score > min_score)  # (B, H, W)
     yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
@@ -1510,7 +1768,7 @@ def decode_motion(out: torch.Tensor, min_score: float = 0.3) -> np.ndarray:
     return ids.numpy()
 
 
-def motion_metrics(pred: np.ndarray, true: np.ndarray) -> dict:
+def motion_metrics(pred, true):
     """Future instance segmentation, scored as FIERY's evaluation does, on instance ids (S, T, H, W), 0 =
     background: IoU per horizon of the vehicle cells, summed over the set; and VPQ. For VPQ, in every sample and
     horizon a predicted and a true instance match where their IoU > 0.5; a match of a true instance that was
@@ -1531,7 +1789,9 @@ def motion_metrics(pred: np.ndarray, true: np.ndarray) -> dict:
             pairs = np.argwhere(ious > 0.5)  # at most one per instance
             for t, q in pairs:
                 switched = last_match.get(t, q) != q
-                tp, fp, fn = tp + (not switched), fp + switched, fn + switched
+                tp += not switched
+                fp += switched
+                fn += switched
                 matched_iou += 0.0 if switched else ious[t, q]
                 last_match[t] = q
             fn += len(np.unique(g[g > 0])) - len(pairs)
@@ -1539,43 +1799,73 @@ def motion_metrics(pred: np.ndarray, true: np.ndarray) -> dict:
     return dict(out, vpq=float(matched_iou / max(tp + fp / 2 + fn / 2, 1.0)))
 
 
-def fit_thresholds(model, data, device, samples=32) -> list:
+THRESHOLDS = np.arange(0.05, 0.95, 0.05)  # the probability thresholds that fitting chooses from
+
+
+def best_threshold(prob, target):
+    """The threshold of THRESHOLDS at which prob > threshold has the best IoU with the boolean target."""
+    return float(max(THRESHOLDS, key=lambda th: iou(prob > th, target)))
+
+
+def fit_thresholds(model, data, device, samples=32):
     """Per horizon, the probability threshold with the best IoU on (a slice of)
     the *training* data; held-out scenes never choose it."""
     part = {k: v[:samples] for k, v in data.items()}
     prob = torch.sigmoid(predict(model, part, device)).numpy()
-    grid = np.arange(0.05, 0.95, 0.05)
-    best = lambda k: max(grid, key=lambda th: iou(prob[:, k] > th, part["occupancy"][:, k]))
-    return [float(best(k)) for k in range(prob.shape[1])]
+    return [best_threshold(prob[:, k], part["occupancy"][:, k]) for k in range(prob.shape[1])]
+
+
+STATIC = "static world (true present)"  # a reference: the true present copied to every horizon
+FULL = "all occupied"
+HELD = ", held still"  # a model's own present copied to every horizon, e.g. "4D pre-training, held still"
 
 
 def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     """Occupancy IoU per horizon on held-out scenes, over all voxels and over
-    the moving-object band, of the model and of two baselines: the static world
-    (the current *target* copied forward: ground truth) and all occupied. A
-    model pre-trained on the "3d" objective knows no future: its current prediction
-    is held still. Returns {name: metrics}, the probabilities (S, T, D, H, W)
-    and the thresholds."""
+    the moving-object band, of the model's forecast; of its own present held
+    still (its "now" probabilities, with its "now" threshold, copied to every
+    horizon: Cam4DOcc's static world, the baseline a forecast has to beat to
+    show it learnt motion); and of two references: the true present copied
+    forward (ground truth, an upper reference, not a rival) and all occupied.
+    A model pre-trained on the "3d" objective has no forecast, only its present
+    held still. Returns {name: metrics}, the probabilities (S, T, D, H, W) and
+    the thresholds."""
     thresholds = fit_thresholds(model, train_data, device)
     prob = torch.sigmoid(predict(model, eval_data, device)).numpy()  # (S, T, D, H, W)
-    if objective == "3d":
-        prob, thresholds = np.repeat(prob[:, :1], prob.shape[1], 1), thresholds[:1] * prob.shape[1]
     occ = eval_data["occupancy"]
-    model_pred = prob > np.array(thresholds)[None, :, None, None, None]
-    static, full = np.repeat(occ[:, :1], occ.shape[1], 1), np.ones_like(occ)
-    rows = {"model": model_pred, "static world": static, "all occupied": full}
-    return {name: occupancy_metrics(pred, eval_data) for name, pred in rows.items()}, prob, thresholds
+    T = occ.shape[1]
+    rows = {}
+    if objective == "4d":
+        rows["forecast"] = prob > np.array(thresholds)[None, :, None, None, None]
+    rows["held still"] = np.repeat(prob[:, :1] > thresholds[0], T, 1)
+    rows.update({STATIC: np.repeat(occ[:, :1], T, 1), FULL: np.ones_like(occ)})
+    return ({name: occupancy_metrics(pred, eval_data) for name, pred in rows.items()}, prob, thresholds)
 
 
-def evaluate(model: UniWorld, data: dict, device) -> dict:
+def fit_motion_thresholds(model, data, device, samples=32):
+    """For decode_motion, on (a slice of) the model's own *fine-tuning* scenes: the vehicle probability threshold
+    with the best IoU, then the centre score threshold with the best VPQ. After a short fine-tuning the
+    probabilities are still low; FIERY's fixed 0.5 would find no vehicle at all."""
+    part = {k: v[:samples] for k, v in data.items()}
+    out = predict(model, part, device)
+    T = part["motion"].shape[1]
+    prob = torch.sigmoid(out[:, :T]).numpy()
+    vehicles = part["motion"] > 0
+    vehicle = best_threshold(prob, vehicles)
+    centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), part["motion"])["vpq"])
+    return float(centre), float(vehicle)
+
+
+def evaluate(model: UniWorld, data, device, fit_on):
     """The downstream model's metrics on `data`: mIoU (semantic), mAP, NDS and TP errors (detection), or IoU per
-    horizon and VPQ (motion)."""
+    horizon and VPQ (motion), decoded with thresholds fitted on `fit_on`, the model's fine-tuning data."""
     out = predict(model, data, device)
     if model.task == "semantic":
         return semantic_metrics(semantic_logits(out).argmax(1).numpy(), data["semantic"])
     if model.task == "detection":
         return detection_metrics(decode_boxes(out, model.cfg), list(data["boxes"]))
-    return motion_metrics(decode_motion(out), data["motion"])
+    centre, vehicle = fit_motion_thresholds(model, fit_on, device)
+    return dict(motion_metrics(decode_motion(out, centre, vehicle), data["motion"]), thresholds=[centre, vehicle])
 
 
 # ---- 10. Plots --------------------------------------------------------------
@@ -1585,11 +1875,21 @@ def evaluate(model: UniWorld, data: dict, device) -> dict:
 
 ARM_COLORS = {"scratch": "gray", "blind": "tab:brown", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue"}
 ARM_COLORS.update({"depth": "tab:green", "depth, then 4D": "tab:olive", "4D, no history": "tab:cyan"})
-BASELINES = {"static world": "k", "oracle": "tab:purple", "all occupied": "tab:pink"}  # drawn dashed
+ARM_COLORS.update({"no carry": "tab:red", "skip, no motion field": "goldenrod", "no dynamic weight": "teal"})
+ARM_COLORS.update({"no depth loss": "navy", "the paper's design": "tab:purple"})
+BASELINES = {STATIC: "k", FULL: "tab:pink"}  # references, drawn dashed
 ARM_COLORS.update(BASELINES)
 
 
-def show_bev(ax, image: np.ndarray, cfg: Config, title: str = "", **imshow):
+def arm_style(arm):
+    """An arm's colour and line: a model's own present held still in the model's colour, dotted."""
+    name = arm.removesuffix(HELD)
+    if name in BASELINES:
+        return dict(color=BASELINES[name], ls="--")
+    return dict(color=ARM_COLORS.get(name), ls=":" if name != arm else "-")
+
+
+def show_bev(ax, image, cfg: Config, title="", **imshow):
     """Draw a (H, W) or (H, W, 3) grid indexed [y, x] with x up and y to the left; returns the image."""
     x0, y0, _, x1, y1, _ = cfg.pc_range
     shown = ax.imshow(np.swapaxes(image, 0, 1)[:, ::-1], origin="lower", extent=(y1, y0, x0, x1), **imshow)
@@ -1597,7 +1897,7 @@ def show_bev(ax, image: np.ndarray, cfg: Config, title: str = "", **imshow):
     return shown
 
 
-def semantic_bev(semantic: np.ndarray) -> np.ndarray:
+def semantic_bev(semantic):
     """(D, H, W) class ids -> (H, W, 3) colours of the highest non-empty voxel."""
     top = np.zeros(semantic.shape[1:], int)
     for layer in semantic:
@@ -1605,7 +1905,7 @@ def semantic_bev(semantic: np.ndarray) -> np.ndarray:
     return CLASS_COLORS[top]
 
 
-def draw_boxes(ax, boxes: np.ndarray, color="k"):
+def draw_boxes(ax, boxes, color="k"):
     """Footprints of boxes (M, >=7) (x, y, z, l, w, h, yaw, ...) on a show_bev axis, with a heading tick."""
     limits = ax.get_xlim(), ax.get_ylim()
     for x, y, _, length, width, _, yaw in boxes[~np.isnan(boxes[:, 0]), :7]:
@@ -1616,7 +1916,7 @@ def draw_boxes(ax, boxes: np.ndarray, color="k"):
     ax.set(xlim=limits[0], ylim=limits[1])  # boxes half outside the grid do not stretch the view
 
 
-def plot_cameras(images: np.ndarray, cfg: Config):
+def plot_cameras(images, cfg: Config):
     """The six images (N, 3, Hi, Wi) in the nuScenes layout: front row, back row."""
     import matplotlib.pyplot as plt
 
@@ -1630,49 +1930,59 @@ def plot_cameras(images: np.ndarray, cfg: Config):
     return fig
 
 
-def plot_occupancy(prob: np.ndarray, target: np.ndarray, cfg: Config, threshold=0.5):
-    """Rows: target, prediction, static world (the current target copied);
-    columns: horizons. Each panel is the BEV of voxels above the ground layer,
-    coloured by how many of them are occupied in each cell."""
+def plot_occupancy(prob, target, cfg: Config, thresholds):
+    """Rows: the target, the 4D forecast, and the model's own present held
+    still (its "now", with its "now" threshold, copied forward); columns:
+    horizons. Each panel is the BEV of voxels above the ground layer, coloured
+    by how many of them are occupied in each cell."""
     import matplotlib.pyplot as plt
 
-    T, z0 = target.shape[0], cfg.ground_layer + 1  # z0: the first layer above the ground
-    predicted, static = prob > np.reshape(threshold, (-1, 1, 1, 1)), np.repeat(target[:1], T, 0)
-    rows = [("target", target), ("4D prediction", predicted), ("static world", static)]
+    T = target.shape[0]
+    z0 = cfg.ground_layer + 1  # the first layer above the ground
+    forecast = prob > np.reshape(thresholds, (-1, 1, 1, 1))
+    held = np.repeat(forecast[:1], T, 0)
+    rows = [("target", target), ("4D forecast", forecast), ("its present, held still", held)]
+    scale = dict(cmap="viridis", vmin=0, vmax=target.shape[1] - z0)
     fig, axes = plt.subplots(3, T, figsize=(3 * T + 1, 9), squeeze=False)
     for r, (name, occ) in enumerate(rows):
         for k in range(T):
-            title, scale = f"{name}, +{k * cfg.keyframe_dt:.1f} s", dict(cmap="viridis", vmin=0, vmax=occ.shape[1] - z0)
+            title = f"{name}, +{k * cfg.keyframe_dt:.1f} s"
             shown = show_bev(axes[r, k], occ[k, z0:].sum(0), cfg, title, **scale)
             axes[r, k].label_outer()
     fig.colorbar(shown, ax=axes, shrink=0.6, label="occupied voxels above the ground, per cell")
     return fig
 
 
-def plot_losses(histories: dict):
+def plot_losses(histories):
     """Loss curves, one panel per {panel: {run label: history}}."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(histories), figsize=(4 * len(histories), 3), squeeze=False)
+    fig, axes = plt.subplots(1, len(histories), figsize=(5.2 * len(histories), 3.4), squeeze=False)
     for ax, (name, runs) in zip(axes[0], histories.items()):
         for label, h in runs.items():
             ax.plot(h, label=label, lw=1, color=ARM_COLORS.get(label.split(",")[0]))
         ax.set(title=name, xlabel="step", ylabel="loss", yscale="log")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
 
 
-def plot_detections(semantic: np.ndarray, boxes: np.ndarray, detections: np.ndarray, cfg: Config, min_score=0.3):
-    """The semantic target with the true boxes, and the detections over them."""
+def plot_detections(semantic, boxes, detections, cfg: Config):
+    """The semantic target with the true boxes, and over them the detector's
+    best-scoring boxes, as many as there are true ones (after a short
+    fine-tuning few scores clear a fixed threshold)."""
     import matplotlib.pyplot as plt
 
+    n = int((~np.isnan(boxes[:, 0])).sum())
+    best = detections[np.argsort(-detections[:, 9])[:n]]
+    lowest = f", scores >= {best[-1, 9]:.2f}" if n else ""
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5))
-    show_bev(axes[0], semantic_bev(semantic), cfg, "semantic target, true boxes")
-    show_bev(axes[1], semantic_bev(semantic) * 0.4 + 0.6, cfg, f"detections (red, score > {min_score}) and truth")
+    show_bev(axes[0], semantic_bev(semantic), cfg, "semantic target, true boxes (black)")
+    title = f"the {n} best detections (red{lowest})"
+    show_bev(axes[1], semantic_bev(semantic) * 0.4 + 0.6, cfg, title)
     for ax in axes:
         draw_boxes(ax, boxes)
-    draw_boxes(axes[1], detections[detections[:, 9] > min_score], "red")
+    draw_boxes(axes[1], best, "red")
     fig.tight_layout()
     return fig
 
@@ -1680,7 +1990,7 @@ def plot_detections(semantic: np.ndarray, boxes: np.ndarray, detections: np.ndar
 def save_figure(fig, path):
     import matplotlib.pyplot as plt
 
-    write_atomic(path, lambda p: fig.savefig(p, dpi=90))
+    write_atomic(path, lambda p: fig.savefig(p, dpi=100))
     plt.close(fig)
 
 
@@ -1689,20 +1999,27 @@ def save_figure(fig, path):
 # encoder (or not), fine-tune it on each task at each label fraction, and keep
 # every held-out number in one table, {(task, label fraction, arm): metrics},
 # where the pre-training rows (task "occupancy") and the baselines have
-# fraction None. A claim says that one entry beats another; over several seeds
-# it is decided on the per-seed paired differences d: "holds" if mean(d) > 2
-# standard errors, "fails" if mean(d) < -2 standard errors, a tie otherwise.
+# fraction None. A new experiment is declared in three tables: its arms (ARMS),
+# what it runs (EXPERIMENTS) and what it claims (CLAIMS). A claim says that one
+# entry beats another; over several seeds it is decided on the per-seed paired
+# differences d: "holds" if mean(d) > 2 standard errors, "fails" if mean(d) <
+# -2 standard errors, a tie otherwise.
 
 METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ")
-LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")
-SHOWN = dict(occupancy=("iou", "iou_moving"), semantic=("miou",), detection=("map", "nds", "mAVE"))
-SHOWN.update(motion=("iou", "vpq"), loss=("printed typo",))
-QUICK = dict(pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1)
-QUICK.update(keyframes_per_scene=2)  # a tiny budget that runs every step in seconds; its numbers mean nothing
+LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")  # errors: mAVE is the velocity error in m/s
+PER_HORIZON = dict(occupancy=("iou", "iou_moving"), motion=("iou",))  # a value per horizon, now to +F
+SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
+QUICK = dict(
+    pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1, keyframes_per_scene=2
+)
+# QUICK: a tiny budget that runs every step in seconds; its numbers mean nothing
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
-CHECKPOINTS = (1, 3, 9, 18)  # --experiment convergence scores one fine-tuning run at these multiples of finetune_steps
 EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
-S, BL, P3, P4, DE = "scratch", "blind", "3D pre-training", "4D pre-training", "depth"  # the arms' names
+S = "scratch"
+BL = "blind"
+P3 = "3D pre-training"
+P4 = "4D pre-training"
+DE = "depth"
 ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; Config overrides of the arm)
     S: ((), {}),
     BL: ((), dict(blind=True)),
@@ -1713,37 +2030,45 @@ ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; 
     "4D, no history": (("4d",), dict(history_frames=0)),
     **{f"{n} keyframe{'s' * (n > 1)}": (("3d",), dict(fused_keyframes=n)) for n in (1, 3, 5)},
     "3, moving cars moved": (("3d",), dict(move_cars=True)),
-    "focal loss": (("4d",), {}),
     "plain BCE": (("4d",), dict(focal_alpha=0.5, focal_gamma=0.0)),  # = BCE / 2
+    # the levers, each left out in turn, and all of them: the paper's design
+    "no carry": (("4d",), dict(carry=False)),
+    "skip, no motion field": (("4d",), dict(max_shift=(0, 0))),
+    "no dynamic weight": (("4d",), dict(dynamic_weight=1.0)),
+    "no depth loss": (("4d",), dict(depth_weight=0.0)),
+    "the paper's design": (("4d",), dict(carry=False, dynamic_weight=1.0, depth_weight=0.0)),
 }
+LEVERS = ("no carry", "skip, no motion field", "no dynamic weight", "no depth loss", "the paper's design")
 EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), tasks, seeds by default)
     "demo": ((P4, S, BL), None, TASKS, 1),
     "label-efficiency": ((S, P3, P4), FRACTIONS, TASKS, 3),
     "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 5),
     "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 4),  # 5 seeds took 15.4 min on a slow day
-    "convergence": ((S, DE, P4), None, ("semantic", "detection"), 3),
     "fusion-frames": ((S, "1 keyframe", "3 keyframes", "5 keyframes", "3, moving cars moved"), None, TASKS, 3),
-    "loss": ((S, "focal loss", "plain BCE"), None, TASKS, 5),
+    "loss": ((S, P4, "plain BCE"), None, TASKS, 5),
+    "levers": ((P4, *LEVERS), None, (), 4),  # pre-training only
 }
 HEADLINE = (("semantic", "miou"), ("detection", "map"), ("motion", "iou", -1))  # -1: the last horizon, +1.5 s
-MOVING, HISTORY = (("occupancy", "iou_moving", -2), ("occupancy", "iou_moving", -1)), (("detection", "mAVE"),)
+MOVING = (("occupancy", "iou_moving", -2), ("occupancy", "iou_moving", -1))  # the band at +1.0 s and +1.5 s
+GRID = (("occupancy", "iou", -1),)  # all voxels at +1.5 s
+HISTORY = (("detection", "mAVE"),)
 MOTION = (("motion", "iou", -1), ("motion", "vpq"))
 # the paper's numbers for the claims
 HELPS = "BEVFormer mAP 0.416 -> 0.432 (Table 2); BEVerse future IoU 38.7 -> 40.5, VPQ 33.3 -> 35.0 (Table 1)"
 MOTION_4D = "BEVerse future IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, 3D -> 4D pre-training (Table 1)"
 LABELS_75 = "UniWorld-3D with 75% of the labels matches BEVFormer with all of them (Fig. 4)"
 DD3D = "DETR3D: DD3D depth pre-training 0.412 mAP, DD3D + UniWorld-3D 0.431 (Table 3)"
-CURVE = "Occ-BEV: +4 NDS after the first epoch, and still ahead after 24 (Fig. 3)"
 SEEING = [(S, BL, HEADLINE, ""), (P4, BL, HEADLINE, "")]  # what a score owes to seeing, above the layout prior
 CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, or (arm, label fraction)
-    "demo": [(P4, S, HEADLINE + MOTION[1:], HELPS), *SEEING, (P4, "static world", MOVING, "")],
+    "demo": [(P4, S, HEADLINE + MOTION[1:], HELPS), *SEEING, (P4, P4 + HELD, MOVING, "")],
     "label-efficiency": [((arm, 0.5), (S, 1.0), HEADLINE, LABELS_75) for arm in (P3, P4)]
     + [((P4, x), (S, x), HEADLINE, HELPS) for x in FRACTIONS]
     + [(P4, P3, MOTION, MOTION_4D)],
     "3d-vs-4d": [
-        (P4, P3, MOVING[1:] + MOTION, MOTION_4D),
+        (P4, P4 + HELD, MOVING, ""),
+        (P4, P3 + HELD, MOVING[1:] + GRID, ""),
+        (P4, P3, MOTION, MOTION_4D),
         (P3, P4, HEADLINE[1:2], "mAP 0.438 (3D), 0.432 (4D)"),
-        (P4, "static world", MOVING, ""),
         (P4, "4D, no history", MOVING[1:] + HISTORY + MOTION, ""),
         (P4, S, HEADLINE, HELPS),
         *SEEING,
@@ -1754,17 +2079,17 @@ CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, 
         (P3, DE, HEADLINE, DD3D),
         (DE, S, HEADLINE, ""),
     ],
-    "convergence": [(arm, S, [(t, m, k) for t, m in HEADLINE[:2] for k in (0, -1)], CURVE) for arm in (P4, DE)],
     "fusion-frames": [
         ("3 keyframes", "1 keyframe", HEADLINE, "mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
         ("3 keyframes", "5 keyframes", HEADLINE, "mAP 0.438 (3 keyframes), 0.429 (5) (Table 5)"),
         ("3, moving cars moved", "3 keyframes", HEADLINE, "mAP 0.438 -> 0.445 with labelled fusion (Table 7)"),
     ],
-    "loss": [("focal loss", "plain BCE", HEADLINE, ""), ("first step", "lowest", (("loss", "printed typo"),), "")],
+    "loss": [(P4, "plain BCE", HEADLINE, "")],  # the focal loss against BCE
+    "levers": [(P4, arm, MOVING[1:] + GRID, "") for arm in LEVERS] + [(arm, arm + HELD, MOVING, "") for arm in LEVERS],
 }
 
 
-def experiment_claims(name: str, cfg: Config) -> list:
+def experiment_claims(name, cfg: Config):
     """CLAIMS[name] as (a, b, paper): entry a beats entry b; an entry is (task, fraction, arm, metric, index into
     a list-valued metric or None), the fraction cfg.label_fraction for a downstream task unless given."""
     out = []
@@ -1772,72 +2097,73 @@ def experiment_claims(name: str, cfg: Config) -> list:
         for task, metric, *index in metrics:
             entries = []
             for arm in (a, b):
-                arm, fraction = arm if isinstance(arm, tuple) else (arm, cfg.label_fraction if task in TASKS else None)
+                default = cfg.label_fraction if task in TASKS else None
+                arm, fraction = arm if isinstance(arm, tuple) else (arm, default)
                 entries.append((task, fraction, arm, metric, index[0] if index else None))
             out.append((*entries, paper))
     return out
 
 
-def run_seed(name: str, cfg: Config, device="cpu", workers: int = 2, log_every: int = 0):
+def label_config(arm):
+    """The Config overrides of an arm that change its pre-training labels (arms that share them share a pool)."""
+    return tuple((k, v) for k, v in ARMS[arm][1].items() if k in ("fused_keyframes", "move_cars"))
+
+
+def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
     """One seed of an experiment: its table {(task, fraction, arm): metrics}, the held-out data and the models of
     the last arm, for the demo's figures."""
     arms, fractions, tasks, _ = EXPERIMENTS[name]
-    start, fractions = time.time(), fractions or (cfg.label_fraction,)
-    lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes", "motion"), workers)
+    fractions = fractions or (cfg.label_fraction,)
+    start = time.time()
+    lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes", "motion"), workers) if tasks else {}
     ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
-    labels = ("occupancy",) + ("lidar_depth",) * any(DE in ARMS[arm][0] for arm in arms)
-    label_config = lambda arm: tuple((k, v) for k, v in ARMS[arm][1].items() if k in ("fused_keyframes", "move_cars"))
+    labels = ("occupancy", "seen_free", "lidar_depth")  # every pre-training target (pretraining_labels)
     pools = {}  # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
     for key in {label_config(arm) for arm in arms if ARMS[arm][0]}:
-        pools[key] = build_dataset(dataclasses.replace(cfg, **dict(key)), scene_seeds(cfg, "pretrain"), labels, workers)
+        pool_cfg = dataclasses.replace(cfg, **dict(key))
+        pools[key] = build_dataset(pool_cfg, scene_seeds(cfg, "pretrain"), labels, workers)
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
-    states, models, truth = {}, {}, ev["motion"]  # the motion baselines: the vehicles now held still, and moved on
-    oracle = np.stack([np.where(np.isin(m, m[0][m[0] > 0]), m, 0) for m in truth])  # exact: velocities are constant
-    rows = {("motion", None, "static world"): motion_metrics(np.repeat(truth[:, :1], truth.shape[1], 1), truth)}
-    rows["motion", None, "oracle"] = motion_metrics(oracle, truth)
+    held = np.repeat(ev["motion"][:, :1], ev["motion"].shape[1], 1)  # the vehicles now, held still
+    rows = {("motion", None, STATIC): motion_metrics(held, ev["motion"])}
+    states = {}
+    models = {}
     for arm in arms:  # pre-training, each objective in turn, for the same total number of steps
-        (objectives, overrides), pool = ARMS[arm], pools.get(label_config(arm))
-        c, steps = dataclasses.replace(cfg, **overrides), cfg.pretrain_steps // max(len(objectives), 1)
+        objectives, overrides = ARMS[arm]
+        pool = pools.get(label_config(arm))
+        c = dataclasses.replace(cfg, **overrides)
+        steps = cfg.pretrain_steps // max(len(objectives), 1)
         for objective in objectives:
             model, loss = pretrain(c, pool, device, steps, objective, states.get(arm), log_every=log_every)
             states[arm] = encoder_state(model)
         if objectives[-1:] in (("3d",), ("4d",)):
             scores, _, thresholds = evaluate_pretraining(model, pool, ev, device, objectives[-1])
-            rows["occupancy", None, arm] = dict(scores.pop("model"), threshold=thresholds, loss=loss)
-            rows.update({("occupancy", None, baseline): m for baseline, m in scores.items()})
+            own = "forecast" if "forecast" in scores else "held still"  # a 3D model has only its present held still
+            scores[own].update(threshold=thresholds, loss=loss)
+            names = {"forecast": arm, "held still": arm + HELD}
+            rows.update({("occupancy", None, names.get(k, k)): metrics for k, metrics in scores.items()})
             models["occupancy"] = model
-    if name == "loss":  # the paper's printed alpha = 2, gamma = 0.25, briefly: the loss runs away below zero
-        typo = lambda x, y: focal_loss(x, y, 2.0, 0.25)  # the paper's printed alpha and gamma, which Config refuses
-        loss = pretrain(cfg, pools[()], device, max(cfg.pretrain_steps // 5, 2), loss=typo, log_every=0)[1]
-        for arm, value in (("first step", loss[0]), ("lowest", np.nanmin(loss))):  # it can run away to -inf, NaN
-            rows["loss", None, arm] = {"printed typo": float(value)}
-    checkpoints = [n * cfg.finetune_steps for n in (CHECKPOINTS if name == "convergence" else (1,))]
-    for arm, fraction, task in itertools.product(arms, fractions, tasks):  # fine-tuning, scored at each checkpoint
-        c, part, scores = dataclasses.replace(cfg, **ARMS[arm][1]), subset(lab, fraction), []
-        keep = lambda step, model, s=scores: step in checkpoints and s.append(evaluate(model, ev, device))
-        models[task], loss = finetune(c, part, task, states.get(arm), device, checkpoints[-1], log_every, keep)
-        listed = {k: [x[k] for x in scores] for k in scores[0] if not isinstance(scores[0][k], dict)}
-        metrics = scores[0] if len(scores) == 1 else listed  # over the checkpoints
+    for arm, fraction, task in itertools.product(arms, fractions, tasks):  # fine-tuning
+        c = dataclasses.replace(cfg, **ARMS[arm][1])
+        part = subset(lab, fraction)
+        models[task], loss = finetune(c, part, task, states.get(arm), device, log_every=log_every)
+        metrics = evaluate(models[task], ev, device, part)
         rows[task, fraction, arm] = dict(metrics, scenes=len(set(part["scene"].tolist())), loss=loss)
     return rows, ev, models
 
 
-def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", workers: int = 2) -> dict:
-    """An experiment (or the demo) over `seeds` seeds: prints the table and the claims, writes results.json and
+def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
+    """An experiment (or the demo) over `seeds` seeds: prints the tables and the claims, writes results.json and
     figures."""
-    start, runs, demo = time.time(), [], name == "demo"
+    start = time.time()
+    demo = name == "demo"
+    steps = cfg.finetune_steps * (1 if demo else EXPERIMENT_FINETUNE)
+    runs = []
     for s in range(seeds):
-        steps = cfg.finetune_steps * (1 if name in ("demo", "convergence") else EXPERIMENT_FINETUNE)
         c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=steps)
         print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
         rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
         runs.append(rows)
-    summary = {}  # {(task, fraction, arm): {metric: (mean, std) over the seeds}}, elementwise for lists
-    for key, metrics in runs[0].items():
-        for metric, v in metrics.items():
-            if isinstance(v, (int, float, list)):
-                values = np.array([rows[key][metric] for rows in runs], float)
-                summary.setdefault(key, {})[metric] = (values.mean(0).tolist(), values.std(0).tolist())
+    summary = summarize(runs)
     claims = judge(experiment_claims(name, cfg), runs, cfg, name)
     print_results(summary, seeds, cfg)
     print_claims(claims)
@@ -1847,85 +2173,198 @@ def run_experiment(name: str, cfg: Config, seeds: int, out: str, device="cpu", w
     else:
         save_figure(plot_experiment(name, summary, seeds, cfg), os.path.join(folder, f"{name}.png"))
     res = dict(experiment=name, seeds=seeds, seconds=round(time.time() - start, 1), config=dataclasses.asdict(cfg))
-    res.update(claims=claims, summary=records(summary), runs=[records(rows) for rows in runs])
+    res.update(claims=claims, runs=[records(rows) for rows in runs])
     write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
     print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
 
 
-def records(table: dict) -> list:
+def summarize(runs):
+    """{(task, fraction, arm): {metric: (mean, std) over the seeds}}, elementwise for list-valued metrics."""
+    summary = {}
+    for key, metrics in runs[0].items():
+        for metric, v in metrics.items():
+            if isinstance(v, (int, float, list)):
+                values = np.array([rows[key][metric] for rows in runs], float)
+                summary.setdefault(key, {})[metric] = (values.mean(0).tolist(), values.std(0).tolist())
+    return summary
+
+
+def records(table):
     """{(task, fraction, arm): metrics} -> a list of dicts, for JSON."""
     return [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
 
 
-def judge(claims: list, runs: list, cfg: Config, name: str) -> list:
+def claim_text(a, b, cfg: Config, name):
+    """What the claim "entry a beats entry b" compares, e.g. "4D pre-training vs scratch, semantic mIoU, 25%
+    labels"."""
+    task, fraction_a, arm_a, metric, k = a
+    fraction_b, arm_b = b[1], b[2]
+    what = f"{task} {METRIC_NAMES.get(metric, metric)}"
+    if k is not None:
+        what += f" at +{(k % (1 + cfg.future_frames)) * cfg.keyframe_dt:.1f} s"
+    if fraction_a != fraction_b:
+        return f"{arm_a} with {fraction_a:.1%} of the labels vs {arm_b} with {fraction_b:.1%}, {what}"
+    labels = "" if fraction_a is None else f", {fraction_a:.1%} labels"
+    return f"{arm_a} vs {arm_b}, {what}{labels}".replace(".0%", "%")
+
+
+def judge(claims, runs, cfg: Config, name):
     """Each claim (a, b, paper): entry a beats entry b, decided on the paired differences over the runs (one
     table per seed). With one seed there is no verdict, only which one is ahead."""
     out = []
     for a, b, paper in claims:
-        task, fa, arm_a, metric, k = a
-        values = [[rows[x[:3]][metric] if k is None else rows[x[:3]][metric][k] for rows in runs] for x in (a, b)]
-        d = (-1 if metric in LOWER_IS_BETTER else 1) * np.subtract(*values)
+        metric, k = a[3], a[4]
+        values = np.array([[rows[e[:3]][metric] for rows in runs] for e in (a, b)], float)  # (2, seeds, ...)
+        values = values if k is None else values[..., k]  # (2, seeds)
+        sign = -1 if metric in LOWER_IS_BETTER else 1
+        d = sign * (values[0] - values[1])  # > 0 where a is better
         se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
         if se is None:
             verdict = "ahead" if d.mean() > 0 else "behind" if d.mean() < 0 else "level"
         else:
             verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
-        when = "" if k is None else f" at +{(k % (1 + cfg.future_frames)) * cfg.keyframe_dt:.1f} s"
-        when = f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps" if name == "convergence" else when
-        who = f"{arm_a} beats {b[2]}"
-        if fa != b[1]:
-            who = f"{arm_a} with {fa * 100:g}% of the labels beats {b[2]} with {b[1] * 100:g}%"
-        labels = f" at {fa * 100:g}% labels" if fa is not None and fa == b[1] else ""
-        claim = f"{who} on {task} {METRIC_NAMES.get(metric, metric)}{when}{labels}"
-        if task == "loss":
-            claim = "with the printed alpha = 2, gamma = 0.25 the pre-training loss runs away (first step vs lowest)"
-        (ma, sa), (mb, sb) = ((float(np.mean(v)), float(np.std(v))) for v in values)
-        numbers = dict(a=ma, a_std=sa, b=mb, b_std=sb, diff=float(d.mean()), se=se, seeds=len(d))
-        out.append(dict(verdict=verdict, claim=claim, **numbers, paper=paper))
+        mean_a, mean_b = values.mean(1).tolist()
+        claim = dict(verdict=verdict, claim=claim_text(a, b, cfg, name), arm=a[2], a=mean_a, b=mean_b)
+        out.append(dict(claim, diff=float(d.mean()), se=se, seeds=len(d), paper=paper))
     return out
 
 
-def print_claims(claims: list):
+VERDICT_WORDS = dict(ahead="{} ahead", behind="{} behind", level="level")  # one seed
+VERDICT_WORDS.update(holds="holds: {} ahead", tie="tie", fails="FAILS: {} behind")  # over seeds
+
+
+def verdict_text(claim):
+    """A claim's paired difference (over seeds with its s.e. and d / s.e.) and its outcome in words."""
+    d = claim["diff"]
+    words = VERDICT_WORDS[claim["verdict"]].format(claim["arm"])
+    if claim["se"] is None:
+        return f"{d:+.3f}: {words}"
+    ratio = d / claim["se"] if claim["se"] else math.inf
+    return f"{d:+.3f} ± {claim['se']:.3f}, {ratio:+.2f} s.e., {claim['seeds']} seeds: {words}"
+
+
+def claim_line(claim):
+    """One claim as it is printed: what it compares, both means, the verdict."""
+    return f"{claim['claim']}: {claim['a']:.3f} vs {claim['b']:.3f}, {verdict_text(claim)}"
+
+
+def print_claims(claims):
     print()
-    for c in claims:
-        noise = f" +- {c['se']:.3f} over {c['seeds']} seeds" if c["se"] is not None else " (one seed: no verdict)"
-        verdict = c["verdict"].upper() if c["verdict"] == "fails" else c["verdict"]
-        print(f"  {verdict:<6} {c['claim']}: {c['a']:.3f} vs {c['b']:.3f}, paired difference {c['diff']:+.3f}{noise}")
+    if claims and claims[0]["se"] is None:
+        print("  One seed, so no verdicts: each line says which is ahead; the experiments decide over seeds.")
+    for claim in claims:
+        print("  " + claim_line(claim))
 
 
-def print_results(summary: dict, seeds: int, cfg: Config):
-    """One line per entry and metric: the mean (+- std over seeds), per horizon for per-horizon metrics."""
-    horizons = "".join(f"{f'+{k * cfg.keyframe_dt:.1f}s' if k else 'now':>14}" for k in range(1 + cfg.future_frames))
-    print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s){'':>26}{horizons}")
-    for (task, fraction, arm), metrics in sorted(summary.items(), key=lambda item: list(SHOWN).index(item[0][0])):
-        for metric in [m for m in SHOWN[task] if m in metrics]:
-            mean, std = (np.ravel(x) for x in metrics[metric])  # a list over checkpoints (of lists) is shown flat
-            cells = "".join(f"{m:>8.3f}" + (f"+-{s:.3f}" if seeds > 1 else " " * 6) for m, s in zip(mean, std))
-            labels = "" if fraction is None else f"{fraction:.0%}"
-            print(f"  {task:<10} {METRIC_NAMES.get(metric, metric):<18} {labels:>5} {arm:<22}{cells}")
+def value_text(mean, std, seeds):
+    """A mean, with its std over the seeds when there are several."""
+    return f"{mean:.3f}" + (f"±{std:.3f}" if seeds > 1 else "")
 
 
-def results_table(folder: str):
-    """The README's table of results, made from every folder/NAME/results.json: one row per claim."""
-    print("| claim | the paper | the toy: a vs b, mean ± std | paired difference, mean ± s.e. | verdict | run |")
-    print("|---|---|---|---|---|---|")
-    for path in sorted(glob.glob(os.path.join(folder, "*", "results.json"))):
-        res = json.load(open(path))
-        for c in res["claims"]:
-            toy = f"{c['a']:.3f} ± {c['a_std']:.3f} vs {c['b']:.3f} ± {c['b_std']:.3f}"
-            diff = f"{c['diff']:+.3f} ± {c['se'] or 0:.3f} ({c['seeds']} seeds)"
-            verdict = f"**{c['verdict']}** | `{res['experiment']}`"
-            print(f"| {c['claim']} | {c['paper'] or '—'} | {toy} | {diff} | {verdict} |")
+def table_rows(summary, metrics):
+    """(task, label fraction, arm, metric, means, stds) of the entries of summary that have one of `metrics`
+    {task: names}, in the order of `metrics`, then of the summary."""
+    for task, names in metrics.items():
+        for metric in names:
+            for (t, fraction, arm), values in summary.items():
+                if t == task and metric in values:
+                    yield task, fraction, arm, metric, *values[metric]
 
 
-def demo_figures(cfg: Config, rows: dict, ev: dict, models: dict, folder: str, device):
+def labels_text(fraction):
+    """A label fraction as the tables print it: "25% labels", "12.5% labels"; "" for the pre-training rows."""
+    return "" if fraction is None else f"{fraction:.1%} labels".replace(".0%", "%")
+
+
+def print_results(summary, seeds, cfg: Config):
+    """The held-out means (± std over the seeds) in two tables: the metrics per horizon, then the single numbers."""
+    T = 1 + cfg.future_frames
+    width = 14 if seeds > 1 else 8
+    horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, T)]
+    spread = " ± std" if seeds > 1 else ""
+    print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
+    print(f"  {'':<62}" + "".join(f"{h:>{width}}" for h in horizons))
+    for task, fraction, arm, metric, mean, std in table_rows(summary, PER_HORIZON):
+        what = f"{task} {METRIC_NAMES[metric]} {labels_text(fraction)}"
+        cells = [value_text(m, s, seeds) for m, s in zip(mean, std)]
+        if arm == STATIC:  # the true present copied: at "now" it is the target itself
+            cells[0] = "= target"
+        print(f"  {what:<32}{arm:<30}" + "".join(f"{c:>{width}}" for c in cells))
+    columns = [(task, metric) for task, names in SINGLE.items() for metric in names]
+    columns = [(t, m) for t, m in columns if any(k[0] == t and m in v for k, v in summary.items())]
+    print("\nSingle numbers (mAVE: the velocity error in m/s, lower is better):")
+    print(f"  {'':<62}" + "".join(f"{METRIC_NAMES.get(m, m):>{width}}" for _, m in columns))
+    for fraction, arm in dict.fromkeys((k[1], k[2]) for k in summary if k[0] in SINGLE):
+        found = [summary.get((task, fraction, arm), {}).get(metric) for task, metric in columns]
+        cells = ["" if v is None else value_text(*v, seeds) for v in found]
+        print(f"  {labels_text(fraction):<32}{arm:<30}" + "".join(f"{c:>{width}}" for c in cells))
+
+
+HEADLINES = (  # the README's first table, pooled over every set of seeds: (experiment, claim, the paper's number)
+    ("3d-vs-4d", "4D pre-training vs scratch, semantic mIoU, 25% labels", "Occ3D: +3% mIoU over BEVStereo (Table 4)"),
+    ("3d-vs-4d", "4D pre-training vs scratch, detection mAP, 25% labels", "BEVFormer 0.416 -> 0.432 mAP (Table 2)"),
+    ("3d-vs-4d", "4D pre-training vs scratch, motion IoU at +1.5 s, 25% labels", "BEVerse 38.7 -> 40.5 IoU (Table 1)"),
+    ("3d-vs-4d", "4D pre-training vs blind, detection mAP, 25% labels", ""),
+    ("label-efficiency", "4D pre-training with 50% of the labels vs scratch with 100%, detection mAP", LABELS_75),
+    ("depth", "depth, then 4D vs depth, detection mAP, 25% labels", "DD3D 0.412 -> DD3D + UniWorld-3D 0.431 mAP"),
+    ("3d-vs-4d", "4D pre-training vs 4D pre-training, held still, occupancy moving-object IoU at +1.5 s", ""),
+    ("3d-vs-4d", "4D pre-training vs 3D pre-training, held still, occupancy moving-object IoU at +1.5 s", ""),
+    ("3d-vs-4d", "4D pre-training vs 3D pre-training, held still, occupancy IoU at +1.5 s", ""),
+    ("3d-vs-4d", "4D pre-training vs 3D pre-training, motion IoU at +1.5 s, 25% labels", "BEVerse 39.4 -> 40.5 IoU"),
+    ("3d-vs-4d", "3D pre-training vs 4D pre-training, detection mAP, 25% labels", "mAP 0.438 (3D), 0.432 (4D)"),
+    ("fusion-frames", "3 keyframes vs 1 keyframe, detection mAP, 25% labels", "mAP 0.417 (1), 0.438 (3) (Table 5)"),
+)
+
+
+def load_runs(folders):
+    """{experiment: [(folder, Config, runs)]} from every FOLDER/NAME/results.json; runs: one table per seed."""
+    found = {}
+    for folder in folders:
+        for path in sorted(glob.glob(os.path.join(folder, "*", "results.json"))):
+            res = json.load(open(path))
+            cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["config"].items()})
+            runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
+            found.setdefault(res["experiment"], []).append((folder, cfg, runs))
+    return found
+
+
+def results_table(folders):
+    """The README's tables, from FOLDER/NAME/results.json of every folder: the headline claims judged over the
+    seeds of all folders together, then every claim, judged at each folder's seeds and at all of them pooled."""
+    judged = {}  # experiment -> {folder: its claims judged, and "pooled": over the seeds of all folders}
+    for name, sets in load_runs(folders).items():
+        cfg = sets[0][1]
+        claims = experiment_claims(name, cfg)
+        judged[name] = {folder: judge(claims, runs, cfg, name) for folder, _, runs in sets}
+        judged[name]["pooled"] = judge(claims, [r for _, _, runs in sets for r in runs], cfg, name)
+    print("| claim | the paper | the toy: a vs b | paired difference ± s.e. over the seeds: verdict | run |")
+    print("|---|---|---|---|---|")
+    for name, text, paper in HEADLINES:
+        for c in judged.get(name, {}).get("pooled", []):
+            if c["claim"] == text:
+                print(f"| {text} | {paper or '—'} | {c['a']:.3f} vs {c['b']:.3f} | {verdict_text(c)} | `{name}` |")
+    columns = list(folders) + ["pooled"]
+    print("\n| claim | the paper | " + " | ".join(f"seeds of `{f}`" for f in folders) + " | pooled | run |")
+    print("|---" * (len(columns) + 3) + "|")
+    for name, by_set in judged.items():
+        paper = None
+        for i, c in enumerate(by_set["pooled"]):
+            cells = [verdict_text(by_set[f][i]) if f in by_set else "—" for f in columns]
+            shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
+            paper = c["paper"]
+            print(f"| {c['claim']} | {shown} | " + " | ".join(cells) + f" | `{name}` |")
+
+
+def demo_figures(cfg: Config, rows, ev, models, folder, device):
     """The demo's checkpoint and figures, of the first held-out sample."""
     save_checkpoint(models["occupancy"], cfg, os.path.join(folder, "uniworld_pretrained.pt"))
-    first, pre = {k: v[:1] for k, v in ev.items()}, rows["occupancy", None, P4]
+    first = {k: v[:1] for k, v in ev.items()}
+    pre = rows["occupancy", None, P4]
     prob = torch.sigmoid(predict(models["occupancy"], first, device)).numpy()[0]
     save_figure(plot_cameras(ev["images"][0, -1], cfg), os.path.join(folder, "cameras.png"))
-    save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"]), os.path.join(folder, "occupancy.png"))
+    occupancy = plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"])
+    save_figure(occupancy, os.path.join(folder, "occupancy.png"))
     losses = {"pre-training": {P4: pre["loss"]}}
     losses.update({t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS})
     save_figure(plot_losses(losses), os.path.join(folder, "losses.png"))
@@ -1933,42 +2372,25 @@ def demo_figures(cfg: Config, rows: dict, ev: dict, models: dict, folder: str, d
     save_figure(plot_detections(ev["semantic"][0], ev["boxes"][0], detections, cfg), os.path.join(folder, "bev.png"))
 
 
-def plot_experiment(name: str, summary: dict, seeds: int, cfg: Config):
-    """One panel per headline metric, a line or a bar per arm: against the label fraction (label-efficiency) or
-    the fine-tuning steps (convergence), else a bar; and the pre-training IoU per horizon. Baselines are dashed."""
+def plot_experiment(name, summary, seeds, cfg: Config):
+    """One panel per headline metric and one of the moving-band IoU of pre-training, each at the last horizon
+    where it has several: a bar per arm (and label fraction), in the arm's colour; a model's own present held
+    still hatched //, a reference hatched .."""
     import matplotlib.pyplot as plt
 
-    panels = HEADLINE + (("occupancy", "iou" if name == "loss" else "iou_moving"),)
-    panels = [p for p in panels if any(k[0] == p[0] for k in summary)]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 3.8), squeeze=False)
-    arms = list(dict.fromkeys(k[2] for k in summary))
+    panels = [p for p in HEADLINE + (("occupancy", "iou_moving"),) if any(k[0] == p[0] for k in summary)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 4.6), squeeze=False)
     for ax, (task, metric, *_) in zip(axes[0], panels):
-        for i, arm in enumerate(arms):
-            keys = [k for k in summary if k[0] == task and k[2] == arm]
-            if not keys:
-                continue
-            mean, std = (np.array([summary[k][metric][j] for k in keys]) for j in (0, 1))  # (fractions, ...)
-            mean, std = (mean[..., -1], std[..., -1]) if task == "motion" else (mean, std)  # at +1.5 s
-            style = dict(label=arm, color=ARM_COLORS.get(arm), ls="--" if arm in BASELINES else "-")
-            if task == "occupancy":
-                ax.errorbar(np.arange(mean.shape[1]) * cfg.keyframe_dt, mean[0], std[0], marker="o", **style)
-                ax.set(xlabel="horizon (s)", xticks=np.arange(mean.shape[1]) * cfg.keyframe_dt)
-            elif keys[0][1] is None:  # a baseline
-                ax.axhline(mean[0], **style)
-            elif name == "convergence":
-                ax.errorbar(np.array(CHECKPOINTS) * cfg.finetune_steps, mean[0], std[0], marker="o", **style)
-                ax.set(xscale="log", xlabel="fine-tuning steps")
-            elif len(keys) > 1:
-                ax.errorbar([k[1] for k in keys], mean, std, marker="o", **style)
-                ax.set(xscale="log", xlabel="share of the labelled scenes")
-                ax.set_xticks([k[1] for k in keys], [f"{k[1]:.1%}" for k in keys], minor=False)
-                ax.minorticks_off()
-            else:
-                ax.bar(i, mean[0], yerr=std[0], capsize=3, color=style["color"], label=arm)
-                ax.set_xticks([])
-        at = f" at +{cfg.future_frames * cfg.keyframe_dt:.1f} s" if task == "motion" else ""
+        keys = [k for k in summary if k[0] == task and metric in summary[k]]
+        for i, key in enumerate(keys):
+            mean, std = (np.ravel(v)[-1] for v in summary[key][metric])
+            style = arm_style(key[2])
+            hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
+            ax.bar(i, mean, yerr=std, capsize=3, color=style["color"], hatch=hatch, edgecolor="k", lw=0.5)
+        names = [f"{k[2]}, {labels_text(k[1])}" if k[1] else k[2] for k in keys]
+        ax.set_xticks(range(len(keys)), names, rotation=60, ha="right", fontsize=8)
+        at = f" at +{cfg.future_frames * cfg.keyframe_dt:.1f} s" if task in PER_HORIZON else ""
         ax.set(title=f"{task} {METRIC_NAMES[metric]}{at}", ylabel=METRIC_NAMES[metric])
-        ax.legend(fontsize=7)
     fig.suptitle(f"{name}: held-out scenes, mean and std over {seeds} seed(s)")
     fig.tight_layout()
     return fig
@@ -1981,25 +2403,34 @@ def training_step(model, opt, batch):
     opt.step()
 
 
-def run_bench(cfg: Config):
-    """The speed of what sets the demo's time, as medians of repeats."""
+def median_ms(fn):
+    """The median time of fn() over 9 calls after a warm-up one, ms."""
+    return 1000 * float(np.median(timeit.repeat(fn, number=1, repeat=10)[1:]))
 
-    ms = lambda fn: 1000 * float(np.median(timeit.repeat(fn, number=1, repeat=10)[1:]))  # the first one warms up
-    adamw = lambda model: torch.optim.AdamW(model.parameters(), fused=True)
-    step = lambda model, b: functools.partial(training_step, model, adamw(model), b)
-    scene, keyframes, data = make_scene(cfg, 0), iter(range(1000)), scene_samples(cfg, 1, ("occupancy",))
-    t_render = ms(lambda: render_frame(scene, next(keyframes) % 8, cfg))
-    print(f"render one keyframe (6 images {cfg.image_size} and a LiDAR sweep): {t_render:.1f} ms (target: <= 100 ms)")
-    print("one pre-training step (forward, backward, AdamW), ms:       temporal  single-frame")
-    for batch_size in (cfg.batch_size, 4):
-        b = to_device(data, list(range(batch_size)), "cpu", INPUTS + ("occupancy",))
-        times = [ms(step(UniWorld(dataclasses.replace(cfg, history_frames=h)), b)) for h in (cfg.history_frames, 0)]
-        target = " (target: <= 100 ms)" if batch_size == 4 else ""
-        print(f"  batch {batch_size}{'':>50}{times[0]:8.1f}{times[1]:14.1f}{target}")
-    points = frustum_points(cfg, b["intrinsics"], b["cam2ego"]).reshape(4, -1, 3)
-    feats = torch.randn(*points.shape[:2], cfg.context_channels)
-    t_splat = ms(lambda: splat(feats, points, cfg))
-    print(f"splat of 4 x {points.shape[1]} frustum points, C = {cfg.context_channels}: {t_splat:.2f} ms")
+
+def bench_step(cfg: Config, batch):
+    """A pre-training step of a fresh model on batch, ready to time."""
+    model = UniWorld(cfg)
+    opt = torch.optim.AdamW(model.parameters(), fused=True)
+    return functools.partial(training_step, model, opt, batch)
+
+
+def run_bench(cfg: Config):
+    """What sets the demo's time, as medians of repeats: rendering, and a pre-training step in ms and in GFLOP/s,
+    next to a plain float32 matrix multiply's GFLOP/s, the most this machine gives."""
+    t_render = median_ms(functools.partial(render_frame, make_scene(cfg, 0), 0, cfg))
+    print(f"render one keyframe (6 images {cfg.image_size} and a LiDAR sweep): {t_render:.1f} ms")
+    data = scene_samples(cfg, 1, ("occupancy",))
+    batch = to_device(data, list(range(cfg.batch_size)), "cpu", INPUTS + ("occupancy",))
+    with FlopCounterMode(display=False) as counter:
+        bench_step(cfg, batch)()
+    gflop = counter.get_total_flops() / 1e9
+    step_ms = median_ms(bench_step(cfg, batch))
+    speed = f"{step_ms:.1f} ms, {gflop:.2f} GFLOP, {gflop / step_ms * 1000:.1f} GFLOP/s"
+    print(f"one pre-training step (batch {cfg.batch_size}; forward, backward, AdamW): {speed}")
+    a = torch.randn(1024, 1024)
+    matmul = 2 * 1024**3 / 1e6 / median_ms(functools.partial(torch.mm, a, a))
+    print(f"a 1024 x 1024 float32 matrix multiply: {matmul:.1f} GFLOP/s")
 
 
 def main(argv=None):
@@ -2008,10 +2439,10 @@ def main(argv=None):
     add("--demo", action="store_true", help="pre-train, fine-tune, evaluate; write results.json and figures")
     add("--experiment", choices=[e for e in EXPERIMENTS if e != "demo"], help="one of the paper's experiments")
     add("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
-    add("--bench", action="store_true", help="time rendering, training steps and the splat")
-    add("--table", metavar="DIR", help="print the README's results table from DIR/*/results.json")
+    add("--bench", action="store_true", help="time rendering and the training step, against the machine's limit")
+    add("--table", nargs="+", metavar="DIR", help="print the README's tables from DIR/*/results.json, pooled")
     add("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
-    add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 3 to 5, see EXPERIMENTS)")
+    add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 4 or 5, see EXPERIMENTS)")
     add("--device", default="cpu", help="torch device: cpu (default) or cuda")
     add("--out", help="output folder (default runs/demo, runs/experiments)")
     add("--workers", type=int, default=2, help="processes that render scenes (default 2)")
@@ -2029,12 +2460,19 @@ def main(argv=None):
             parser.error(f"--set {item}: {e}")
     if (args.seeds is not None and args.seeds < 1) or args.workers < 0:
         parser.error("--seeds must be >= 1 and --workers >= 0")
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        parser.error(f"--device {args.device}: not a torch device; use cpu or cuda")
+    if device.type not in ("cpu", "cuda"):
+        parser.error(f"--device {args.device}: uniworld runs on cpu or cuda")
+    if device.type == "cuda" and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
     if args.demo or args.experiment:
-        name, folder = ("demo", "runs/demo") if args.demo else (args.experiment, "runs/experiments")
+        name = args.experiment or "demo"
+        folder = args.out or ("runs/demo" if args.demo else "runs/experiments")
         seeds = args.seeds or (1 if args.quick else EXPERIMENTS[name][3])
-        run_experiment(name, cfg, seeds, args.out or folder, args.device, args.workers)
+        run_experiment(name, cfg, seeds, folder, args.device, args.workers)
     elif args.make_data:
         make_data_tiny(args.make_data, cfg)
         print(f"wrote {os.path.join(args.make_data, 'scenes.npz')}")
