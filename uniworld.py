@@ -1941,7 +1941,7 @@ def plot_occupancy(prob, target, cfg: Config, thresholds):
     z0 = cfg.ground_layer + 1  # the first layer above the ground
     forecast = prob > np.reshape(thresholds, (-1, 1, 1, 1))
     held = np.repeat(forecast[:1], T, 0)
-    rows = [("target", target), ("4D forecast", forecast), ("its present, held still", held)]
+    rows = [("target", target), ("4D forecast", forecast), ("held still", held)]
     scale = dict(cmap="viridis", vmin=0, vmax=target.shape[1] - z0)
     fig, axes = plt.subplots(3, T, figsize=(3 * T + 1, 9), squeeze=False)
     for r, (name, occ) in enumerate(rows):
