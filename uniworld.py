@@ -2204,9 +2204,11 @@ def claim_text(a, b, cfg: Config, name):
     if k is not None:
         what += f" at +{(k % (1 + cfg.future_frames)) * cfg.keyframe_dt:.1f} s"
     if fraction_a != fraction_b:
-        return f"{arm_a} with {fraction_a:.1%} of the labels vs {arm_b} with {fraction_b:.1%}, {what}"
-    labels = "" if fraction_a is None else f", {fraction_a:.1%} labels"
-    return f"{arm_a} vs {arm_b}, {what}{labels}".replace(".0%", "%")
+        text = f"{arm_a} with {fraction_a:.1%} of the labels vs {arm_b} with {fraction_b:.1%}, {what}"
+    else:
+        labels = "" if fraction_a is None else f", {fraction_a:.1%} labels"
+        text = f"{arm_a} vs {arm_b}, {what}{labels}"
+    return text.replace(".0%", "%")  # 25%, 12.5%
 
 
 def judge(claims, runs, cfg: Config, name):
