@@ -168,7 +168,7 @@ def test_rendered_depth_agrees_with_marching_along_each_ray():
                 pixels.append((v, u))
                 on_cars += 1
         for v, u in pixels:
-            d, o = (c2w[:3, :3] @ np.linalg.inv(K) @ [u, v, 1.0], c2w[:3, 3])  # through the pixel's centre
+            d, o = c2w[:3, :3] @ np.linalg.inv(K) @ [u, v, 1.0], c2w[:3, 3]  # through the pixel's centre
             rel = solids - o  # the solids whose bounding sphere the ray passes near
             along = np.clip(rel @ d / (d @ d), 0, far)
             gap = np.linalg.norm(rel - along[:, None] * d, axis=1)
@@ -592,7 +592,7 @@ def test_lift_splat_matches_a_loop_over_cameras_bins_and_cells():
             depth = 2.0 + (d + 0.5) * 2.0
             for i in range(h):
                 for j in range(w):
-                    u, v = (uw.FEATURE_STRIDE * j + 1.5, uw.FEATURE_STRIDE * i + 1.5)  # the cell's pixel centre
+                    u, v = uw.FEATURE_STRIDE * j + 1.5, uw.FEATURE_STRIDE * i + 1.5  # the cell's pixel centre
                     p = c2e[n, :3, :3] @ (np.linalg.inv(K[n]) @ [u, v, 1.0] * depth) + c2e[n, :3, 3]
                     ix, iy, iz = (math.floor((p[a] - cfg.pc_range[a]) / cfg.voxel_size[a]) for a in range(3))
                     if 0 <= ix < 32 and 0 <= iy < 32 and 0 <= iz < 8:
@@ -953,7 +953,7 @@ def test_depth_targets_are_the_nearest_lidar_return_of_each_cell():
         nearest = {}  # a loop over the points: (row, column) of the feature cell -> the nearest return's depth
         for p in points:
             u, v, z = project(p, K, c2e)
-            i, j = (math.floor((v + 0.5) / uw.FEATURE_STRIDE), math.floor((u + 0.5) / uw.FEATURE_STRIDE))
+            i, j = math.floor((v + 0.5) / uw.FEATURE_STRIDE), math.floor((u + 0.5) / uw.FEATURE_STRIDE)
             if z > 1e-3 and 0 <= i < targets.shape[1] and 0 <= j < targets.shape[2]:
                 nearest[i, j] = min(nearest.get((i, j), np.inf), z)
                 if nearest[i, j] == z and round(v) in range(36) and round(u) in range(64):  # and its pixel's depth
@@ -1072,7 +1072,7 @@ def test_iou_and_semantic_metrics_match_counting_by_hand():
     tp, fp, fn = (pred & target).sum(), (pred & ~target).sum(), (~pred & target).sum()
     assert uw.iou(pred, target) == pytest.approx(tp / (tp + fp + fn))
     mask = rng.random((3, 4, 5)) > 0.5
-    tp, fp, fn = ((pred & target & mask).sum(), (pred & ~target & mask).sum(), (~pred & target & mask).sum())
+    tp, fp, fn = (pred & target & mask).sum(), (pred & ~target & mask).sum(), (~pred & target & mask).sum()
     assert uw.iou(pred, target, mask) == pytest.approx(tp / (tp + fp + fn))
     sp, st = rng.integers(0, 7, (2, 8, 6, 6)), rng.integers(0, 7, (2, 8, 6, 6))
     m = uw.semantic_metrics(sp, st)

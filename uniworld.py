@@ -214,7 +214,7 @@ class Config:
 PARKING_WIDTH = 2.5  # a parking lane, m
 CAR_SIZE = (4.5, 1.9, 1.6)  # length, width, height, m
 CAR_GAP = 2.0  # the least gap between two cars of one lane at any time the scene is looked at, m
-MAX_SPEED, STOPPED = (10.0, 0.2)  # m/s of the fastest car; the share of cars in a driving lane that stand still
+MAX_SPEED, STOPPED = 10.0, 0.2  # m/s of the fastest car; the share of cars in a driving lane that stand still
 STREET = (-70.0, 130.0)  # s range of a street, m: enough for every keyframe's grid and sensors
 FACADES = np.array([[0.80, 0.55, 0.40], [0.85, 0.80, 0.65], [0.60, 0.60, 0.65], [0.70, 0.35, 0.30], [0.90, 0.90, 0.85]])
 PAINTS = np.array([[0.85, 0.1, 0.1], [0.1, 0.3, 0.9], [0.95, 0.8, 0.1], [0.1, 0.7, 0.3], [0.9, 0.45, 0.1]])
@@ -444,9 +444,9 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     o_loc = rotate_yaw(origin - centers[near], -yaw)  # (J', 3): the rays' origin in every box's frame
     d_loc = rotate_yaw(dirs[:, None], -yaw)  # (R, J', 3): every ray's direction in every box's frame
     d = np.where(np.abs(d_loc) < 1e-12, 1e-12, d_loc)
-    s1, s2 = ((-half - o_loc) / d, (half - o_loc) / d)  # (R, J', 3): where the ray crosses each slab's two planes
+    s1, s2 = (-half - o_loc) / d, (half - o_loc) / d  # (R, J', 3): where the ray crosses each slab's two planes
     enter = np.minimum(s1, s2)
-    s_in, s_out = (enter.max(-1), np.maximum(s1, s2).min(-1))  # (R, J'): where the ray enters and leaves the box
+    s_in, s_out = enter.max(-1), np.maximum(s1, s2).min(-1)  # (R, J'): where the ray enters and leaves the box
     s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
     k = s_in.argmin(1)  # the nearest box of every ray
     s = s_in[np.arange(len(dirs)), k]
@@ -1250,6 +1250,8 @@ class OccupancyDecoder(nn.Module):
         self.cfg = cfg
         self.convs = nn.Sequential(conv_bn(c, 2 * c, dims=3), conv_bn(2 * c, 2 * c, dims=3))
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
+        if not cfg.carry:
+            return
         rx, ry = cfg.max_shift
         shifts = (2 * rx + 1) * (2 * ry + 1)
         self.motion = nn.Conv2d(cfg.bev_channels, shifts, 1)  # logits of the displacements, per BEV cell
@@ -1388,7 +1390,7 @@ def detection_targets(boxes, cfg: Config):
     mask = np.zeros((B, H, W), bool)
     for b in range(B):
         for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
-            fx, fy = ((x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1])
+            fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
             ix, iy = math.floor(fx), math.floor(fy)
             heat[b] = np.maximum(heat[b], gaussian(ix, iy, H, W))
             size = np.log([length, width, height])
@@ -1839,7 +1841,7 @@ def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
         rows["forecast"] = prob > np.array(thresholds)[None, :, None, None, None]
     rows["held still"] = np.repeat(prob[:, :1] > thresholds[0], T, 1)
     rows.update({STATIC: np.repeat(occ[:, :1], T, 1), FULL: np.ones_like(occ)})
-    return ({name: occupancy_metrics(pred, eval_data) for name, pred in rows.items()}, prob, thresholds)
+    return {name: occupancy_metrics(pred, eval_data) for name, pred in rows.items()}, prob, thresholds
 
 
 def fit_motion_thresholds(model, data, device, samples=32):
@@ -2009,10 +2011,9 @@ METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="mo
 LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")  # errors: mAVE is the velocity error in m/s
 PER_HORIZON = dict(occupancy=("iou", "iou_moving"), motion=("iou",))  # a value per horizon, now to +F
 SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
-QUICK = dict(
-    pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1, keyframes_per_scene=2
-)
-# QUICK: a tiny budget that runs every step in seconds; its numbers mean nothing
+# a tiny budget that runs every step in seconds; its numbers mean nothing
+QUICK = dict(pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1)
+QUICK.update(keyframes_per_scene=2)
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
 EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
 S = "scratch"
@@ -2195,6 +2196,16 @@ def records(table):
     return [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
 
 
+def percent(fraction):
+    """A label fraction as the tables print it: "25%", "12.5%"."""
+    return f"{fraction:.1%}".replace(".0%", "%")
+
+
+def labels_text(fraction):
+    """A label fraction with its word: "25% labels"; "" for the pre-training rows (fraction None)."""
+    return "" if fraction is None else f"{percent(fraction)} labels"
+
+
 def claim_text(a, b, cfg: Config, name):
     """What the claim "entry a beats entry b" compares, e.g. "4D pre-training vs scratch, semantic mIoU, 25%
     labels"."""
@@ -2204,11 +2215,9 @@ def claim_text(a, b, cfg: Config, name):
     if k is not None:
         what += f" at +{(k % (1 + cfg.future_frames)) * cfg.keyframe_dt:.1f} s"
     if fraction_a != fraction_b:
-        text = f"{arm_a} with {fraction_a:.1%} of the labels vs {arm_b} with {fraction_b:.1%}, {what}"
-    else:
-        labels = "" if fraction_a is None else f", {fraction_a:.1%} labels"
-        text = f"{arm_a} vs {arm_b}, {what}{labels}"
-    return text.replace(".0%", "%")  # 25%, 12.5%
+        return f"{arm_a} with {percent(fraction_a)} of the labels vs {arm_b} with {percent(fraction_b)}, {what}"
+    labels = "" if fraction_a is None else f", {labels_text(fraction_a)}"
+    return f"{arm_a} vs {arm_b}, {what}{labels}"
 
 
 def judge(claims, runs, cfg: Config, name):
@@ -2272,11 +2281,6 @@ def table_rows(summary, metrics):
             for (t, fraction, arm), values in summary.items():
                 if t == task and metric in values:
                     yield task, fraction, arm, metric, *values[metric]
-
-
-def labels_text(fraction):
-    """A label fraction as the tables print it: "25% labels", "12.5% labels"; "" for the pre-training rows."""
-    return "" if fraction is None else f"{fraction:.1%} labels".replace(".0%", "%")
 
 
 def print_results(summary, seeds, cfg: Config):
@@ -2444,7 +2448,7 @@ def main(argv=None):
     add("--bench", action="store_true", help="time rendering and the training step, against the machine's limit")
     add("--table", nargs="+", metavar="DIR", help="print the README's tables from DIR/*/results.json, pooled")
     add("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
-    add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 4 or 5, see EXPERIMENTS)")
+    add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 3 to 5, see EXPERIMENTS)")
     add("--device", default="cpu", help="torch device: cpu (default) or cuda")
     add("--out", help="output folder (default runs/demo, runs/experiments)")
     add("--workers", type=int, default=2, help="processes that render scenes (default 2)")
@@ -2471,7 +2475,7 @@ def main(argv=None):
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
     if args.demo or args.experiment:
-        name = args.experiment or "demo"
+        name = "demo" if args.demo else args.experiment
         folder = args.out or ("runs/demo" if args.demo else "runs/experiments")
         seeds = args.seeds or (1 if args.quick else EXPERIMENTS[name][3])
         run_experiment(name, cfg, seeds, folder, args.device, args.workers)
