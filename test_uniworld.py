@@ -1105,7 +1105,7 @@ def judge_paired(diffs, metric="miou"):
     """uw.judge on the claim "A beats B", where A scores 0.5 + d and B 0.5 at each seed."""
     a, b = ("semantic", 0.25, "A", metric, None), ("semantic", 0.25, "B", metric, None)
     runs = [{a[:3]: {metric: 0.5 + d}, b[:3]: {metric: 0.5}} for d in diffs]
-    return uw.judge([(a, b, "")], runs, uw.Config(), "demo")[0]
+    return uw.judge([(a, b, "")], runs, uw.Config())[0]
 
 
 def test_judge_decides_at_two_standard_errors_of_the_paired_differences():
@@ -1591,8 +1591,8 @@ def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
         json.dump(res, open(tmp_path / folder / "loss" / "results.json", "w"))
     found = uw.load_runs([str(tmp_path / "a"), str(tmp_path / "b")])
     all_runs = [r for _, _, runs in found["loss"] for r in runs]
-    pooled = uw.judge(claims, all_runs, CFG, "loss")
-    alone = uw.judge(claims, found["loss"][0][2], CFG, "loss")
+    pooled = uw.judge(claims, all_runs, CFG)
+    alone = uw.judge(claims, found["loss"][0][2], CFG)
     out = subprocess.run(
         [sys.executable, os.path.join(HERE, "uniworld.py"), "--table", "a", "b"],
         cwd=tmp_path,

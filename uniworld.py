@@ -2165,7 +2165,7 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
         rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
         runs.append(rows)
     summary = summarize(runs)
-    claims = judge(experiment_claims(name, cfg), runs, cfg, name)
+    claims = judge(experiment_claims(name, cfg), runs, cfg)
     print_results(summary, seeds, cfg)
     print_claims(claims)
     folder = out if demo else os.path.join(out, name)
@@ -2206,7 +2206,7 @@ def labels_text(fraction):
     return "" if fraction is None else f"{percent(fraction)} labels"
 
 
-def claim_text(a, b, cfg: Config, name):
+def claim_text(a, b, cfg: Config):
     """What the claim "entry a beats entry b" compares, e.g. "4D pre-training vs scratch, semantic mIoU, 25%
     labels"."""
     task, fraction_a, arm_a, metric, k = a
@@ -2220,7 +2220,7 @@ def claim_text(a, b, cfg: Config, name):
     return f"{arm_a} vs {arm_b}, {what}{labels}"
 
 
-def judge(claims, runs, cfg: Config, name):
+def judge(claims, runs, cfg: Config):
     """Each claim (a, b, paper): entry a beats entry b, decided on the paired differences over the runs (one
     table per seed). With one seed there is no verdict, only which one is ahead."""
     out = []
@@ -2236,7 +2236,7 @@ def judge(claims, runs, cfg: Config, name):
         else:
             verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
         mean_a, mean_b = values.mean(1).tolist()
-        claim = dict(verdict=verdict, claim=claim_text(a, b, cfg, name), arm=a[2], a=mean_a, b=mean_b)
+        claim = dict(verdict=verdict, claim=claim_text(a, b, cfg), arm=a[2], a=mean_a, b=mean_b)
         out.append(dict(claim, diff=float(d.mean()), se=se, seeds=len(d), paper=paper))
     return out
 
@@ -2342,8 +2342,8 @@ def results_table(folders):
     for name, sets in load_runs(folders).items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
-        judged[name] = {folder: judge(claims, runs, cfg, name) for folder, _, runs in sets}
-        judged[name]["pooled"] = judge(claims, [r for _, _, runs in sets for r in runs], cfg, name)
+        judged[name] = {folder: judge(claims, runs, cfg) for folder, _, runs in sets}
+        judged[name]["pooled"] = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
     print("| claim | the paper | the toy: a vs b | paired difference ± s.e. over the seeds: verdict | run |")
     print("|---|---|---|---|---|")
     for name, text, paper in HEADLINES:
