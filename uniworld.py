@@ -1240,7 +1240,9 @@ class OccupancyDecoder(nn.Module):
     carried by it to each horizon, and the MLP's future outputs add what motion
     does not explain (a wall coming into view). The static street then costs the
     future outputs nothing, and the gradient that moves a car reaches the motion
-    field, and through it the BEV features, which fine-tuning inherits."""
+    field, and through it the BEV features, which fine-tuning inherits. (At the
+    toy's budget the field learns little of the cars' speeds and mostly spreads
+    them; the README measures it.)"""
 
     def __init__(self, cfg: Config):
         super().__init__()
