@@ -2,7 +2,6 @@
 brute-force loops, formulas written out, and real runs of the command line."""
 
 import dataclasses
-import itertools
 import json
 import math
 import os
@@ -619,7 +618,7 @@ def test_channels_become_heights_as_c_prime_times_d():
 
 
 def test_pretraining_overfits_one_fixed_batch():
-    cfg = dataclasses.replace(CFG, depth_weight=0.0, dynamic_weight=1.0)  # the focal loss of Eq. 1 alone
+    cfg = dataclasses.replace(CFG, depth_weight=0.0)  # the focal loss of Eq. 1 alone
     data = uw.scene_samples(cfg, 5, uw.pretraining_labels(cfg, "4d"))
     one = {k: v[:2] for k, v in data.items()}  # two samples, the batch size: every step sees the same batch
     _, history = uw.pretrain(cfg, one, steps=100, log_every=0)
@@ -631,17 +630,16 @@ def test_pretraining_overfits_one_fixed_batch():
     assert np.mean(history[-5:]) < 0.5 * constant and np.mean(history[-5:]) < 0.2 * history[0], (constant, history[-5:])
 
 
-def test_frames_1_supervises_only_the_current_frame():
+def test_frames_1_supervises_only_the_current_frame(monkeypatch):
     seen = []
+
+    def spy(logits, targets, alpha, gamma):
+        seen.append((logits.shape, targets.shape))
+        return logits.mean()
+
+    monkeypatch.setattr(uw, "focal_loss", spy)
     data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, uw.pretraining_labels(CFG, "3d"))
-    uw.pretrain(
-        CFG,
-        data,
-        steps=1,
-        objective="3d",
-        loss=lambda x, y, weight: seen.append((x.shape, y.shape)) or x.mean(),
-        log_every=0,
-    )
+    uw.pretrain(CFG, data, steps=1, objective="3d", log_every=0)
     assert seen == [(torch.Size([2, 1, *CFG.grid_shape]), torch.Size([2, 1, *CFG.grid_shape]))]
 
 
@@ -650,7 +648,7 @@ class Fixed(torch.nn.Module):
 
     def __init__(self, logits):
         super().__init__()
-        self.logits, self.task, self.dummy = logits, None, torch.nn.Parameter(torch.zeros(1))
+        self.logits, self.task, self.cfg, self.dummy = logits, None, CFG, torch.nn.Parameter(torch.zeros(1))
 
     def forward(self, batch):
         return self.logits[: len(batch["images"])]  # predict() asks in batches of 8 at most, here one batch
@@ -663,6 +661,7 @@ def inputs_of(n):
         intrinsics=np.zeros((n, 6, 3, 3), np.float32),
         cam2ego=np.zeros((n, 6, 4, 4), np.float32),
         past2now=np.zeros((n, 1, 4, 4), np.float32),
+        boxes=np.full((n, uw.MAX_BOXES, 9), np.nan, np.float32),  # no vehicle: the oracle is the present held still
     )
 
 
@@ -993,7 +992,7 @@ def test_labels_with_moving_cars_moved_do_not_smear():
 
 
 def test_pretraining_in_turn_starts_from_the_last_encoder_and_depth_trains_the_image_encoder():
-    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy", "seen_free", "lidar_depth"))
+    data = uw.scene_samples(uw.Config(keyframes_per_scene=2), 5, ("occupancy", "lidar_depth"))
     model, history = uw.pretrain(CFG, data, steps=3, objective="depth", log_every=0)
     torch.manual_seed(CFG.seed)
     fresh = uw.UniWorld(CFG)  # the weights pretrain started from
@@ -1332,16 +1331,17 @@ def differences(a, b, path=""):
 def test_every_experiment_runs_quick(tmp_path, name):
     out = run_cli("--experiment", name, "--quick", "--out", str(tmp_path), cwd=tmp_path)
     assert out.returncode == 0, out.stderr
-    res = json.load(open(tmp_path / name / "results.json"))
+    folder = tmp_path / f"{name}-0-0"  # NAME-SEED-LASTSEED
+    res = json.load(open(folder / "results.json"))
     assert res["experiment"] == name and res["seeds"] == 1 and len(res["runs"]) == 1
     check_claims(res, out.stdout)
     arms, _, tasks, _ = uw.EXPERIMENTS[name]
     fine_tuned = {r["arm"] for r in res["runs"][0] if r["task"] in uw.TASKS and r["fraction"]}
     assert fine_tuned == (set(arms) if tasks else set())
     assert all({"map", "nds", "mATE", "mAVE"} <= set(r) for r in res["runs"][0] if r["task"] == "detection")
-    assert os.path.getsize(tmp_path / name / f"{name}.png") > 1000
-    table = run_cli("--table", str(tmp_path), cwd=tmp_path).stdout.splitlines()  # the README's tables
-    full = table[table.index("") + 3 :]  # the second table: every claim, at these seeds and pooled
+    assert os.path.getsize(folder / f"{name}.png") > 1000
+    table = run_cli("--table", str(tmp_path), cwd=tmp_path).stdout.splitlines()  # the results document
+    full = table[table.index(f"## `{name}`") + 6 :]  # the experiment's table: every claim, at its seeds and pooled
     assert len(full) == len(res["claims"])
     for c, line in zip(res["claims"], full):
         assert line.startswith(f"| {c['claim']} |") and line.count(uw.verdict_text(c)) == 2, line  # one set = pooled
@@ -1359,7 +1359,7 @@ def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path
     assert run_cli("--make-data", "d", cwd=tmp_path).returncode == 0 and (tmp_path / "d" / "scenes.npz").exists()
     # two seeds in a row: the second renders its scenes in worker processes forked after training (it once hung)
     two = run_cli("--experiment", "loss", "--quick", "--seeds", "2", "--out", "e", cwd=tmp_path)
-    assert two.returncode == 0 and json.load(open(tmp_path / "e" / "loss" / "results.json"))["seeds"] == 2
+    assert two.returncode == 0 and json.load(open(tmp_path / "e" / "loss-0-1" / "results.json"))["seeds"] == 2
     for args, message in [
         (("--demo", "--set", "no_such_field=3"), "no field 'no_such_field'"),
         (("--demo", "--set", "voxel_size=[0.7,1,0.5]"), "whole voxels"),
@@ -1399,155 +1399,68 @@ def test_notebook_runs_top_to_bottom(name):
     ).execute()  # raises CellExecutionError on the first failing cell
 
 
-# ---- the levers that let the 4D forecast learn motion ---------------------------
+# ---- what a forecast knows of motion: the oracle and the motion slope ------------------
 
 
-def carry_by_loop(prob, motion, k, max_shift):
-    """uw.carry written as a loop over cells and displacements: content of cell (y, x) goes to (y + k dy, x + k dx)."""
-    rx, ry = max_shift
-    B, D, H, W = prob.shape
-    out = torch.zeros_like(prob)
-    for b, y, x in itertools.product(range(B), range(H), range(W)):
-        for j, (dy, dx) in enumerate(itertools.product(range(-ry, ry + 1), range(-rx, rx + 1))):
-            ty, tx = y + k * dy, x + k * dx
-            if 0 <= ty < H and 0 <= tx < W:
-                out[b, :, ty, tx] += prob[b, :, y, x] * motion[b, j, y, x]
+def car_occupancy(boxes, T, cfg=CFG):
+    """(T, D, H, W) bool, by hand: the voxels above the ground, up to 1.75 m, whose centre lies in a box (x, y, z,
+    length, width, height, yaw 0, vx, vy) moved on at its velocity to each keyframe."""
+    c = uw.voxel_centers(cfg)  # (D, H, W, 3)
+    out = np.zeros((T, *cfg.grid_shape), bool)
+    for k in range(T):
+        for x, y, _, length, width, _, _, vx, vy in boxes:
+            dx = np.abs(c[..., 0] - (x + vx * k * cfg.keyframe_dt))
+            dy = np.abs(c[..., 1] - (y + vy * k * cfg.keyframe_dt))
+            out[k] |= (dx < length / 2) & (dy < width / 2) & (c[..., 2] > 0.25) & (c[..., 2] < 1.75)
     return out
 
 
-def test_carry_moves_each_cell_by_its_displacements_as_a_loop_does():
-    gen = torch.Generator().manual_seed(5)
-    prob = torch.rand(2, 3, 6, 7, generator=gen)
-    for max_shift, k in [((2, 1), 1), ((2, 1), 2), ((1, 0), 3), ((0, 0), 2)]:
-        shifts = (2 * max_shift[0] + 1) * (2 * max_shift[1] + 1)
-        motion = torch.rand(2, shifts, 6, 7, generator=gen).softmax(1)
-        expected = carry_by_loop(prob, motion, k, max_shift)
-        torch.testing.assert_close(uw.carry(prob, motion, k, max_shift), expected)
-    # by hand: one occupied cell whose whole motion is one cell per keyframe along +x, two keyframes on
-    prob = torch.zeros(1, 1, 3, 5)
-    prob[0, 0, 1, 1] = 1.0
-    motion = torch.zeros(1, 9, 3, 5)  # max_shift (1, 1): (dy, dx) in row-major order, (0, +1) is index 5
-    motion[:, 5] = 1.0
-    moved = uw.carry(prob, motion, 2, (1, 1))
-    assert moved[0, 0, 1, 3] == 1.0 and moved.sum() == 1.0
+def one_car_samples(speeds, y=0.0):
+    """One sample per speed: a single car along +x from x = -6 m whose shifts per keyframe are whole cells."""
+    T = 1 + CFG.future_frames
+    boxes = [[(-6.0, y + 0.5, 0.8, 4.0, 2.0, 1.6, 0.0, v, 0.0)] for v in speeds]
+    occupancy = np.stack([car_occupancy(b, T) for b in boxes])  # (S, T, D, H, W)
+    return dict(occupancy=occupancy, boxes=np.stack([uw.pad_boxes(np.array(b)) for b in boxes]))
 
 
-def test_the_decoder_carries_the_present_above_the_ground_and_adds_its_change():
-    cfg = uw.Config(decoder_channels=2, max_shift=(1, 1))
-    decoder = uw.OccupancyDecoder(cfg).eval()
-    seen = {}
-    decoder.mlp.register_forward_hook(lambda module, inputs, output: seen.update(out=output))
-    with torch.no_grad():
-        decoder.motion.bias.zero_()
-        decoder.motion.bias[5] = 50.0  # every cell moves one cell per keyframe along +x
-        bev = torch.randn(1, cfg.bev_channels, 8, 8, generator=torch.Generator().manual_seed(1))
-        logits = decoder(bev)  # (1, T, D, 8, 8)
-    raw = seen["out"]  # the MLP's own outputs: the present, and the change at each horizon
-    now = torch.sigmoid(raw[:, 0])
-    g = cfg.ground_layer + 1
-    for k in range(1, 1 + cfg.future_frames):
-        carried = torch.zeros_like(now)
-        carried[:, :g] = now[:, :g]  # the ground does not move
-        carried[:, g:, :, k:] = now[:, g:, :, :-k]  # x is the last axis: +x is towards higher indices
-        expected = torch.logit(carried.clamp(1e-4, 1 - 1e-4)) + raw[:, k]
-        torch.testing.assert_close(logits[:, k], expected, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(logits[:, 0], raw[:, 0])
-    decoder.cfg = dataclasses.replace(cfg, carry=False)  # the paper's decoder: the MLP's outputs are the logits
-    with torch.no_grad():
-        torch.testing.assert_close(decoder(bev), raw)
+def test_the_motion_slope_is_1_for_cars_moved_at_their_speed_and_0_held_still_or_spread():
+    data = one_car_samples([2.0, 4.0, 6.0])  # 1, 2 and 3 m per keyframe
+    occ = data["occupancy"]
+    T = occ.shape[1]
+    moved = uw.motion_slope(occ, data, CFG)
+    assert math.isnan(moved[0]) and moved[1:] == pytest.approx([1.0] * (T - 1))
+    held = np.repeat(occ[:, :1], T, 1)
+    assert uw.motion_slope(held, data, CFG)[1:] == [0.0] * (T - 1)
+    spread = held.astype(float)  # half of each car stays, a quarter goes 3 m ahead and a quarter 3 m back
+    for k in range(1, T):
+        ahead = uw.shift_cells(occ[:, 0], 3, 0)
+        behind = uw.shift_cells(occ[:, 0], -3, 0)
+        spread[:, k] = 0.5 * occ[:, 0] + 0.25 * ahead + 0.25 * behind
+    assert uw.motion_slope(spread, data, CFG)[1:] == pytest.approx([0.0] * (T - 1), abs=1e-9)
+    prior = np.stack([occ[:, 0]] + [uw.shift_cells(occ[:, 0], 2, 0)] * (T - 1), 1)  # every car 2 m on, whatever
+    assert uw.motion_slope(prior, data, CFG)[1:] == pytest.approx([0.0] * (T - 1), abs=1e-9)  # its speed: no idea
+    assert math.isnan(uw.motion_slope(occ[:1], {k: v[:1] for k, v in data.items()}, CFG)[1])  # one car: no slope
 
 
-def test_the_motion_field_starts_still_with_probability_one_half():
-    decoder = uw.OccupancyDecoder(CFG)
-    field = decoder.motion_field(torch.randn(1, CFG.bev_channels, 4, 4))
-    stay = field.shape[1] // 2  # (dy, dx) = (0, 0) in row-major order
-    torch.testing.assert_close(field[:, stay], torch.full((1, 4, 4), 0.5))
-    torch.testing.assert_close(field.sum(1), torch.ones(1, 4, 4))
-
-
-def test_seen_free_is_what_the_beams_saw_through_on_a_hand_made_street():
-    cfg = uw.Config(future_frames=1, sweeps_between=0, fused_keyframes=1)
-    scene = one_box_scene((10.5, 0.0, 2.0), (0.5, 8.0, 2.0))  # a wall from x = 10 to 11 m, 4 m tall, ego parked
-    free = uw.seen_free(scene, 0, cfg)  # (T, D, H, W); the grid starts at x, y = -16 m and z = -0.25 m, 1 x 1 x 0.5 m
-    assert free.shape == (2, *cfg.grid_shape)
-
-    def voxel(x, y, z):
-        return (
-            math.floor((z + 0.25) / 0.5),
-            math.floor((y + 16) / 1.0),
-            math.floor((x + 16) / 1.0),
-        )
-
-    for t in range(2):  # the ego does not move: the same at both keyframes
-        assert free[t][voxel(5.5, 0.5, 1.5)]  # between the LiDAR and the wall: the beam reaches on to 10 m
-        assert not free[t][voxel(10.5, 0.5, 1.5)]  # the wall itself
-        assert not free[t][voxel(13.5, 0.5, 1.5)]  # behind the wall: no beam got there
-        assert not free[t][voxel(9.5, 0.5, 1.5)]  # within FREE_MARGIN (1 m) of the return: not counted as seen
-        assert not free[t][voxel(1.5, 0.5, 3.5)]  # 57 degrees up, above the top beam (+10 degrees): never looked at
-    # brute force: a voxel is free where the beam nearest to its centre's direction reaches FREE_MARGIN beyond it
-    ranges = uw.lidar_cast(scene, 0.0, cfg)[0]  # (beams, azimuths)
-    dirs = uw.lidar_dirs(cfg).reshape(cfg.lidar_beams, cfg.lidar_azimuths, 3)
-    gen = np.random.default_rng(0)
-    for _ in range(200):
-        iz, iy, ix = (int(gen.integers(n)) for n in cfg.grid_shape)
-        c = uw.voxel_centers(cfg)[iz, iy, ix] - [0, 0, uw.LIDAR_HEIGHT]
-        r = np.linalg.norm(c)
-        elevation = math.degrees(math.asin(c[2] / r))
-        if not cfg.lidar_elevation[1] - 0.6 < elevation < cfg.lidar_elevation[0] + 0.6:
-            continue  # outside the fan of beams (or at its edge, where rounding picks)
-        b, a = np.unravel_index(np.argmax(dirs @ (c / r)), ranges.shape)  # the nearest beam direction
-        assert free[0, iz, iy, ix] == (ranges[b, a] > r + uw.FREE_MARGIN), (iz, iy, ix)
-
-
-def test_dynamic_voxels_are_changes_that_a_beam_saw_through():
-    cfg = uw.Config()  # the ground is layer 0
-    D = 3
-    occupancy = torch.zeros(1, 2, D, 1, 5, dtype=torch.bool)  # (B, T, D, H, W)
-    free = torch.zeros_like(occupancy)
-    occupancy[0, 0, 1, 0, 0] = True  # a car here now, gone at +0.5 s, where the beam then saw through: moved
-    free[0, 1, 1, 0, 0] = True
-    occupancy[0, 1, 1, 0, 2] = True  # a car arrives where the beam saw through now: moved
-    free[0, 0, 1, 0, 2] = True
-    occupancy[0, 1, 2, 0, 3] = True  # a wall comes into view: nothing saw through it before, not motion
-    occupancy[0, 0, 0, 0, 4] = True  # the ground changes: not counted, the ground does not move
-    free[0, 1, 0, 0, 4] = True
-    occupancy[0, :, 2, 0, 1] = True  # static: occupied at both times
-    dynamic = uw.dynamic_voxels(occupancy, free, cfg)
-    expected = torch.zeros_like(occupancy)
-    expected[0, 1, 1, 0, 0] = expected[0, 1, 1, 0, 2] = True
-    assert torch.equal(dynamic, expected)
-
-
-def test_the_focal_loss_weight_is_a_weighted_mean_of_the_terms_of_eq_1():
-    gen = torch.Generator().manual_seed(3)
-    logits = torch.randn(2, 3, 4, 5, generator=gen) * 2
-    targets = torch.rand(2, 3, 4, 5, generator=gen) > 0.7
-    weight = 1 + 6 * (torch.rand(2, 3, 4, 5, generator=gen) > 0.9).float()
-    p = torch.sigmoid(logits.double())
-    pt = torch.where(targets, p, 1 - p)
-    at = torch.where(targets, 0.25, 0.75)
-    by_hand = (weight * -at * (1 - pt) ** 2 * torch.log(pt)).mean()
-    torch.testing.assert_close(
-        uw.focal_loss(logits, targets, 0.25, 2.0, weight).double(), by_hand, rtol=1e-5, atol=1e-7
-    )
-
-
-def test_pretraining_weights_the_moving_voxels_as_configured():
-    cfg = dataclasses.replace(CFG, dynamic_weight=4.0, depth_weight=0.0)
-    data = uw.scene_samples(cfg, 5, uw.pretraining_labels(cfg, "4d"))
-    seen = []
-
-    def spy(logits, targets, weight):
-        seen.append((targets, weight))
-        return logits.mean()
-
-    uw.pretrain(cfg, {k: v[:2] for k, v in data.items()}, steps=1, loss=spy, log_every=0)
-    targets, weight = seen[0]
-    free = torch.tensor(data["seen_free"][:2])
-    dynamic = uw.dynamic_voxels(targets, free, cfg)
-    assert dynamic.any() and set(weight.unique().tolist()) == {1.0, 4.0}
-    assert torch.equal(weight == 4.0, dynamic)
-    assert uw.pretraining_labels(dataclasses.replace(cfg, dynamic_weight=1.0), "4d") == ("occupancy",)
+def test_the_oracle_moves_each_moving_car_of_the_present_and_leaves_the_rest():
+    data = one_car_samples([2.0, 4.0, 0.0])  # the third car stands still
+    wall = np.zeros(CFG.grid_shape, bool)
+    wall[1:6, 20:22, 28] = True  # something that does not move, away from the cars
+    present = data["occupancy"][:, 0] | wall
+    T = 1 + CFG.future_frames
+    scene = dict(data, occupancy=np.repeat(present[:, None], T, 1))  # the oracle reads only the present
+    oracle = uw.moved_present(scene, CFG)
+    expected = data["occupancy"] | wall  # each car moved on by whole cells, the wall kept
+    assert np.array_equal(oracle, expected)
+    assert uw.motion_slope(oracle, data, CFG)[1:] == pytest.approx([1.0] * (T - 1))
+    ids = np.zeros((2, T, 4, 6), np.int16)
+    ids[0, :, 1, 1] = 3  # there now and later
+    ids[0, 2:, 2, 4] = 5  # arrives later: the present cannot know it
+    ids[1, 1:, 0, 0] = 2
+    expected = ids.copy()
+    expected[0, 2:, 2, 4] = 0
+    expected[1] = 0
+    assert np.array_equal(uw.moved_vehicles(ids), expected)
 
 
 def test_motion_thresholds_are_fitted_on_the_fine_tuning_scenes():
@@ -1586,9 +1499,10 @@ def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
                 rows.setdefault(a[:3], {})[a[3]] = value_a[0] if a[4] is None else value_a
                 rows.setdefault(b[:3], {})[b[3]] = value_b[0] if a[4] is None else value_b
             runs.append([dict(task=t, fraction=f, arm=arm, **m) for (t, f, arm), m in rows.items()])
-        res = dict(experiment="loss", config=dataclasses.asdict(dataclasses.replace(CFG, seed=base)), runs=runs)
-        os.makedirs(tmp_path / folder / "loss")
-        json.dump(res, open(tmp_path / folder / "loss" / "results.json", "w"))
+        config = dataclasses.asdict(dataclasses.replace(CFG, seed=base))
+        res = dict(experiment="loss", seeds=3, config=config, runs=runs)
+        os.makedirs(tmp_path / folder / f"loss-{base}-{base + 2}")
+        json.dump(res, open(tmp_path / folder / f"loss-{base}-{base + 2}" / "results.json", "w"))
     found = uw.load_runs([str(tmp_path / "a"), str(tmp_path / "b")])
     all_runs = [r for _, _, runs in found["loss"] for r in runs]
     pooled = uw.judge(claims, all_runs, CFG)
@@ -1600,8 +1514,11 @@ def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
         text=True,
     ).stdout
     assert [c["seeds"] for c in pooled] == [6] * len(claims) and [c["seeds"] for c in alone] == [3] * len(claims)
+    lines = out.splitlines()
+    assert "- set 1: `python uniworld.py --experiment loss --seed 0 --seeds 3`" in lines
+    assert "- set 2: `python uniworld.py --experiment loss --seed 100 --seeds 3`" in lines
     for p, c in zip(pooled, alone):
-        row = next(
-            line for line in out.splitlines()[3:] if line.startswith(f"| {c['claim']} |") and "seeds of" not in line
-        )
+        row = next(line for line in lines[lines.index("## `loss`") :] if line.startswith(f"| {c['claim']} |"))
         assert uw.verdict_text(c) in row and uw.verdict_text(p) in row
+    uw.main(["--table", str(tmp_path / "a"), str(tmp_path / "b"), "--write", str(tmp_path / "r.md")])
+    assert open(tmp_path / "r.md").read() == uw.results_table([str(tmp_path / "a"), str(tmp_path / "b")])

@@ -114,10 +114,7 @@ class Config:
     context_channels: int = 24  # C: channels of the lifted image features that are splatted into BEV
     bev_width: int = 64  # channels inside the BEV encoder
     decoder_channels: int = 8  # C': channels per height level once the decoder reshapes BEV into 3D
-    # The levers that let the 4D forecast learn motion at this budget (README: where the toy differs from the paper)
-    carry: bool = True  # the future = the present carried by a learnt motion field + the decoder's change
-    max_shift: tuple = (5, 1)  # (x, y) cells per keyframe the motion field can carry a cell: 10 and 2 m/s
-    dynamic_weight: float = 7.0  # focal-loss weight of the voxels whose target changes because something moved
+    # The one addition to the paper's pre-training (README: where the toy differs from the paper)
     depth_weight: float = 1.0  # weight of the LiDAR depth loss on the LSS depth in occupancy pre-training (BEVDepth)
     blind: bool = False  # replace every image by zeros: the blind baseline, left with what a layout prior can learn
     # Training.
@@ -165,8 +162,6 @@ class Config:
             ("history_frames", lambda v: 0 <= v <= 2, "0, 1 or 2 (make_scene keeps the cars apart 2 s back)"),
             (POSITIVE, lambda v: v > 0, "> 0"),
             (NON_NEGATIVE, lambda v: v >= 0, ">= 0"),
-            ("dynamic_weight", lambda v: v >= 1, ">= 1 (1: no extra weight)"),
-            ("max_shift", lambda v: len(v) == 2 and min(v) >= 0 and all(int(x) == x for x in v), "2 whole cells >= 0"),
         ]
         for names, legal, rule in rules:
             for name in names.split():
@@ -442,18 +437,21 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     half = scene.box_half[near]
     yaw = scene.box_yaw[near]
     o_loc = rotate_yaw(origin - centers[near], -yaw)  # (J', 3): the rays' origin in every box's frame
-    d_loc = rotate_yaw(dirs[:, None], -yaw)  # (R, J', 3): every ray's direction in every box's frame
+    # (3, R, J'): every ray's direction in every box's frame, the axis first: NumPy reduces over a first axis of
+    # three many times faster than over a last one
+    d_loc = np.moveaxis(rotate_yaw(dirs[:, None], -yaw), -1, 0).copy()
     d = np.where(np.abs(d_loc) < 1e-12, 1e-12, d_loc)
-    s1, s2 = (-half - o_loc) / d, (half - o_loc) / d  # (R, J', 3): where the ray crosses each slab's two planes
+    s1 = (-half - o_loc).T[:, None] / d  # (3, R, J'): where the ray crosses each slab's two planes
+    s2 = (half - o_loc).T[:, None] / d
     enter = np.minimum(s1, s2)
-    s_in, s_out = enter.max(-1), np.maximum(s1, s2).min(-1)  # (R, J'): where the ray enters and leaves the box
+    s_in, s_out = enter.max(0), np.maximum(s1, s2).min(0)  # (R, J'): where the ray enters and leaves the box
     s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
     k = s_in.argmin(1)  # the nearest box of every ray
     s = s_in[np.arange(len(dirs)), k]
     r = np.nonzero(s < hit["s"])[0]  # the rays whose nearest hit so far is this box
     k = k[r]
-    d_hit = d_loc[r, k]  # (R', 3) local directions
-    axis = enter[r, k].argmax(-1)  # the face the ray entered by
+    d_hit = d_loc[:, r, k].T  # (R', 3) local directions
+    axis = enter[:, r, k].argmax(0)  # the face the ray entered by
     n_loc = np.zeros((len(r), 3))
     n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
@@ -638,13 +636,12 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
 
 def cached_sweep(scene: Scene, sweep, cfg: Config, cache):
     """LiDAR sweep number `sweep` (at t = sweep * keyframe_dt / (sweeps_between + 1)), cast once per cache: its
-    returns in the world frame, their class ids and box indices, and its range image (beams, azimuths)."""
+    returns in the world frame, their class ids and box indices."""
     if sweep not in cache:
         t = sweep * cfg.keyframe_dt / (cfg.sweeps_between + 1)
-        ranges, cls, box = lidar_cast(scene, t, cfg)
-        points, cls, box = lidar_returns(ranges, cls, box, cfg)
+        points, cls, box = lidar_sweep(scene, t, cfg)
         pose = ego_pose(scene, t)
-        cache[sweep] = (points @ pose[:3, :3].T + pose[:3, 3], cls, box, ranges)  # ego(t) -> world
+        cache[sweep] = (points @ pose[:3, :3].T + pose[:3, 3], cls, box)  # ego(t) -> world
     return cache[sweep]
 
 
@@ -668,7 +665,7 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     labels = []
     for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
         t = sweep * cfg.keyframe_dt / per
-        world, c, box, _ = cached_sweep(scene, sweep, cfg, cache)
+        world, c, box = cached_sweep(scene, sweep, cfg, cache)
         if cfg.move_cars:  # the velocity of the box each point is on (0 for static ones and for the ground)
             v = np.where(box[:, None] >= 0, scene.box_velocity[box], 0.0)
             world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
@@ -699,47 +696,6 @@ def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
     return np.stack([voxelize(points, cfg) for points in frames])
 
 
-FREE_MARGIN = 1.0  # m: a voxel is seen free where the beam pointing at its centre reaches this much beyond it
-
-
-def seen_free(scene: Scene, kf, cfg: Config, cache=None):
-    """(T, D, H, W) bool, in the ego frame of keyframe kf: the voxels that the
-    LiDAR sweep of keyframe kf + k saw through, at every horizon k. A voxel is
-    seen free where the beam pointing nearest to its centre reaches FREE_MARGIN
-    or more beyond it; a voxel no beam reached (behind a wall, above the top
-    beam) is not. Label-free, like the occupancy: the sweep's own ranges."""
-    cache = {} if cache is None else cache
-    pose_kf = ego_pose(scene, kf * cfg.keyframe_dt)
-    centres = voxel_centers(cfg) @ pose_kf[:3, :3].T + pose_kf[:3, 3]  # (D, H, W, 3) world
-    top, bottom = cfg.lidar_elevation
-    n = cfg.lidar_azimuths
-    out = []
-    for k in range(1 + cfg.future_frames):
-        ranges = cached_sweep(scene, (kf + k) * (cfg.sweeps_between + 1), cfg, cache)[3]
-        pose = ego_pose(scene, (kf + k) * cfg.keyframe_dt)
-        c = (centres - pose[:3, 3]) @ pose[:3, :3] - [0, 0, LIDAR_HEIGHT]  # (D, H, W, 3) from the LiDAR at kf + k
-        r = np.linalg.norm(c, axis=-1)
-        elevation = np.degrees(np.arcsin(c[..., 2] / r))
-        beam = np.round((top - elevation) / (top - bottom) * (cfg.lidar_beams - 1)).astype(int)
-        azimuth = np.floor(np.arctan2(c[..., 1], c[..., 0]) % (2 * math.pi) / (2 * math.pi / n)).astype(int) % n
-        looked = (beam >= 0) & (beam < cfg.lidar_beams)
-        reach = ranges[np.clip(beam, 0, cfg.lidar_beams - 1), azimuth]  # beam a fires at (a + 1/2) steps
-        out.append(looked & (reach > r + FREE_MARGIN))
-    return np.stack(out)
-
-
-def dynamic_voxels(occupancy, free, cfg: Config):
-    """(B, T, D, H, W) bool from the label-free targets (B, T, D, H, W): the
-    voxels above the ground whose target at horizon k differs from now because
-    something moved, i.e. that are occupied at one of the two times and were
-    seen free at the other. A wall that comes into view also changes the
-    target, but nothing saw through it before, so it does not count."""
-    now, free_now = occupancy[:, :1], free[:, :1]
-    moved = (occupancy & free_now) | (now & free)
-    above = torch.arange(occupancy.shape[2], device=occupancy.device) > cfg.ground_layer  # (D,)
-    return (occupancy != now) & moved & above[:, None, None]
-
-
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
 
 
@@ -763,7 +719,8 @@ def box_ids(scene: Scene, t, points, keep):
     near = keep & (np.linalg.norm(centers - middle, axis=1) < reach + np.linalg.norm(scene.box_half, axis=1))
     for j in np.nonzero(near)[0]:  # the boxes that can reach the points
         loc = rotate_yaw(points - centers[j], -scene.box_yaw[j])  # the points in the box's frame
-        ids[np.all((loc >= -scene.box_half[j]) & (loc < scene.box_half[j]), -1)] = j + 1
+        inside = (loc >= -scene.box_half[j]) & (loc < scene.box_half[j])  # (..., 3): per axis
+        ids[inside[..., 0] & inside[..., 1] & inside[..., 2]] = j + 1  # not .all(-1): 10x slower over 3 values
     return ids
 
 
@@ -862,7 +819,7 @@ def depth_targets(points, intrinsics, cam2ego, cfg: Config):
 # pool is the largest, as in practice (image-LiDAR pairs are free, 3D labels
 # are not).
 
-LABELS = ("occupancy", "seen_free", "semantic", "moving", "boxes", "motion")
+LABELS = ("occupancy", "semantic", "moving", "boxes", "motion")
 MAX_BOXES = 32  # boxes per sample are padded with NaN rows to this many
 
 
@@ -877,7 +834,7 @@ def scene_samples(cfg: Config, seed, labels=LABELS):
     Hi, Wi) uint8 of keyframes kf-h .. kf (h = history_frames), past2now (S, h,
     4, 4) from the ego frame of each past keyframe to that of kf, intrinsics
     (S, N, 3, 3), cam2ego (S, N, 4, 4), and the labels asked for: occupancy
-    (S, T, D, H, W) bool, seen_free (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving (S, T, D, H, W)
+    (S, T, D, H, W) bool, semantic (S, D, H, W) int8, moving (S, T, D, H, W)
     bool, boxes (S, MAX_BOXES, 9) NaN-padded, motion (S, T, H, W) int16,
     lidar_depth (S, N, h, w) int8 (see depth_targets)."""
     scene = make_scene(cfg, seed)
@@ -889,8 +846,6 @@ def scene_samples(cfg: Config, seed, labels=LABELS):
         """The label `name` of keyframe kf."""
         if name == "occupancy":
             return occupancy_targets(scene, kf, cfg, cache)
-        if name == "seen_free":
-            return seen_free(scene, kf, cfg, cache)
         if name == "semantic":
             return semantic_targets(scene, kf, cfg).astype(np.int8)
         if name == "moving":
@@ -1215,74 +1170,26 @@ class Encoder(nn.Module):
         return self.bev_encoder(bev), depth_logits  # (B, C' * D, H, W), (B*N, Dd, h, w) of the current keyframe
 
 
-def carry(prob, motion, k, max_shift):
-    """Occupancy probabilities (B, D, H, W) carried k keyframes on by a motion
-    field (B, Ky * Kx, H, W): for every displacement (dy, dx) per keyframe with
-    |dx| <= max_shift[0], |dy| <= max_shift[1] (Kx = 2 max_shift[0] + 1,
-    likewise Ky), in row-major order, the probability that a cell's content
-    moves that way. Each cell's content goes to the cell k (dy, dx) away,
-    weighted by that probability: F.fold sums the shifted copies (it is
-    col2im with dilation k). Content carried off the grid is lost."""
-    rx, ry = max_shift
-    B, D, H, W = prob.shape
-    cols = (prob[:, :, None] * motion[:, None]).reshape(B, -1, H * W)  # (B, D * Ky * Kx, H * W)
-    return F.fold(cols, (H, W), (2 * ry + 1, 2 * rx + 1), dilation=k, padding=(ry * k, rx * k))  # (B, D, H, W)
-
-
 class OccupancyDecoder(nn.Module):
     """BEV (B, C' * D, H, W) -> (B, T, D, H, W) logits: reshape the channels
     into height (C = C' * D, paper Sec. 3.1.1), two 3x3x3 convolutions, then a
-    per-voxel MLP to T logit volumes. Used only in pre-training.
-
-    With cfg.carry (the toy's addition, see the README) the future is the
-    present moved: a 1x1 convolution of the BEV gives every cell a distribution
-    over displacements per keyframe (a motion field), the predicted present is
-    carried by it to each horizon, and the MLP's future outputs add what motion
-    does not explain (a wall coming into view). The static street then costs the
-    future outputs nothing, and the gradient that moves a car reaches the motion
-    field, and through it the BEV features, which fine-tuning inherits. (At the
-    toy's budget the field learns little of the cars' speeds and mostly spreads
-    them; the README measures it.)"""
+    per-voxel MLP to T logit volumes, one per frame, now and the F future ones
+    (the MLP is the authors' Occ-BEV code's). Used only in pre-training."""
 
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.decoder_channels
         self.D = cfg.grid_shape[0]
         T = 1 + cfg.future_frames
-        self.cfg = cfg
         self.convs = nn.Sequential(conv_bn(c, 2 * c, dims=3), conv_bn(2 * c, 2 * c, dims=3))
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
-        if not cfg.carry:
-            return
-        rx, ry = cfg.max_shift
-        shifts = (2 * rx + 1) * (2 * ry + 1)
-        self.motion = nn.Conv2d(cfg.bev_channels, shifts, 1)  # logits of the displacements, per BEV cell
-        nn.init.zeros_(self.motion.weight)
-        with torch.no_grad():  # at the start every cell stays where it is with probability 1/2
-            self.motion.bias.zero_()
-            self.motion.bias[shifts // 2] = math.log(max(shifts - 1, 1))
-
-    def motion_field(self, bev):
-        """BEV (B, C' * D, H, W) -> the probability of every displacement per keyframe (B, Ky * Kx, H, W)."""
-        return self.motion(bev).softmax(1)
 
     def forward(self, bev):
         B, C, H, W = bev.shape
         x = bev.view(B, C // self.D, self.D, H, W)  # (B, C', D, H, W)
         # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
         x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
-        out = self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
-        if not self.cfg.carry:
-            return out
-        now = torch.sigmoid(out[:, 0])  # (B, D, H, W)
-        motion = self.motion_field(bev)  # (B, Ky * Kx, H, W)
-        ground = self.cfg.ground_layer + 1  # the ground layer stays where it is: it does not move
-        future = []
-        for k in range(1, out.shape[1]):
-            above = carry(now[:, ground:], motion, k, self.cfg.max_shift)  # (B, D - ground, H, W)
-            carried = torch.cat([now[:, :ground], above], 1).clamp(1e-4, 1 - 1e-4)  # (B, D, H, W)
-            future.append(torch.logit(carried) + out[:, k])
-        return torch.cat([out[:, :1], torch.stack(future, 1)], 1)  # (B, T, D, H, W)
+        return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
 
 
 # The downstream heads: one 3x3 convolution and a 1x1 to the task's channels, on the BEV features.
@@ -1330,16 +1237,14 @@ class UniWorld(nn.Module):
 # ---- 7. Loss ----------------------------------------------------------------
 
 
-def focal_loss(logits, targets, alpha=0.25, gamma=2.0, weight=None):
+def focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     """Binary focal loss, paper Eq. 1, averaged over frames and voxels:
 
-        loss = -1/(m n) sum_i sum_j w_ij alpha_t (1 - p_t)^gamma log(p_t),
+        loss = -1/(m n) sum_i sum_j alpha_t (1 - p_t)^gamma log(p_t),
 
     p_t = p and alpha_t = alpha where the voxel is occupied, p_t = 1 - p and
     alpha_t = 1 - alpha where it is empty. log(p_t) is computed from the
-    logits (as -BCE-with-logits), so it stays finite for any logit. w is
-    `weight` (broadcast against the logits), 1 everywhere in Eq. 1; pretrain
-    gives the voxels that change because something moved more (dynamic_voxels).
+    logits (as -BCE-with-logits), so it stays finite for any logit.
 
     The paper prints alpha = 2 and gamma = 0.25. With alpha_t = 1 - alpha that
     gives every empty voxel the weight -1: the loss is then maximised, not
@@ -1355,7 +1260,7 @@ def focal_loss(logits, targets, alpha=0.25, gamma=2.0, weight=None):
     log_pt = -F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
     loss = -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt)
-    return (loss if weight is None else loss * weight).mean()
+    return loss.mean()
 
 
 def class_weights(semantic):
@@ -1469,9 +1374,10 @@ def depth_loss(logits, target):
 # loop with a freshly initialised encoder.
 
 
-def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", log_every=25):
+def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", log_every=25, after_step=None):
     """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
-    cfg.batch_size samples, in shuffled epochs. Returns the loss history."""
+    cfg.batch_size samples, in shuffled epochs; after_step(step, model), if
+    given, is called after every step. Returns the loss history."""
     model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
@@ -1487,6 +1393,8 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
         opt.step()
         sched.step()
         history.append(loss.item())
+        if after_step:
+            after_step(step + 1, model)
         if log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
             loss_avg = np.mean(history[-log_every:])
             seconds = time.time() - start
@@ -1501,32 +1409,26 @@ def pretraining_labels(cfg: Config, objective):
     """The label-free targets an objective trains on, besides the images."""
     if objective == "depth":
         return ("lidar_depth",)
-    dynamic = ("seen_free",) if objective == "4d" and cfg.dynamic_weight > 1 else ()
-    return ("occupancy",) + dynamic + ("lidar_depth",) * (cfg.depth_weight > 0)
+    return ("occupancy",) + ("lidar_depth",) * (cfg.depth_weight > 0)
 
 
-def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=None, loss=None, log_every=25):
+def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=None, log_every=25):
     """Label-free pre-training. objective "4d": occupancy now and at the F
     next keyframes (paper Sec. 3.1.2, Eq. 1); "3d": the current occupancy only
     (Occ-BEV, the paper's UniWorld-3D); "depth": each camera's depth bins
     against its projected LiDAR (monocular depth pre-training, as DD3D;
     supervised as BEVDepth does), which trains the image encoder alone. The
-    occupancy objectives add that depth loss, weighted cfg.depth_weight, and
-    "4d" weights the voxels that change because something moved by
-    cfg.dynamic_weight. `init`: an encoder state to start from; `loss(logits,
-    targets, weight=)` replaces the focal loss. Returns the model and its loss
+    occupancy objectives add that depth loss, weighted cfg.depth_weight.
+    `init`: an encoder state to start from. Returns the model and its loss
     history."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective = {objective!r}: choose one of {OBJECTIVES}")
-    if objective == "3d":  # the present alone: nothing to carry (the same weights, one branch fewer to compute)
-        cfg = dataclasses.replace(cfg, carry=False)
     torch.manual_seed(cfg.seed)  # weight init; scenes and batches draw from their own generators, seeded by cfg.seed
     model = UniWorld(cfg)
     device = torch.device(device)
     T = 1 if objective == "3d" else 1 + cfg.future_frames  # volumes supervised
     if init is not None:
         load_state(model.encoder, init, "encoder")
-    loss = loss or functools.partial(focal_loss, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma)
     needs = pretraining_labels(cfg, objective)
     missing = [k for k in needs if k not in data]
     if missing:
@@ -1540,12 +1442,7 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
         inputs = [batch[k] for k in INPUTS]
         bev, depth_logits = model.encoder(*inputs)  # (B, C' * D, H, W), (B*N, Dd, h, w)
         logits = model.head(bev)[:, :T]  # (B, T, D, H, W)
-        occupancy = batch["occupancy"][:, :T]
-        weight = None
-        if "seen_free" in batch:
-            dynamic = dynamic_voxels(occupancy, batch["seen_free"][:, :T], cfg)  # (B, T, D, H, W)
-            weight = 1 + (cfg.dynamic_weight - 1) * dynamic.to(logits.dtype)
-        total = loss(logits, occupancy, weight=weight)
+        total = focal_loss(logits, batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
         if "lidar_depth" in batch:
             total = total + cfg.depth_weight * depth_loss(depth_logits, batch["lidar_depth"].flatten(0, 1))
         return total
@@ -1554,9 +1451,10 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
     return model, train(model, loss_fn, data, steps, cfg, device, f"pretrain {objective}", log_every)
 
 
-def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=None, log_every=25):
+def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=None, log_every=25, after_step=None):
     """Fine-tune on a downstream task from scratch (init None) or from a
-    pre-trained encoder's state dict, `init`. Returns the model and its loss history."""
+    pre-trained encoder's state dict, `init`; after_step as in train. Returns
+    the model and its loss history."""
     torch.manual_seed(cfg.seed + 1)  # the heads' (and scratch encoders') init
     model = UniWorld(cfg, task)
     device = torch.device(device)
@@ -1576,7 +1474,7 @@ def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=
 
     name = f"finetune {task} ({'scratch' if init is None else 'pre-trained'})"
     steps = cfg.finetune_steps if steps is None else steps
-    return model, train(model, loss_fn, data, steps, cfg, device, name, log_every)
+    return model, train(model, loss_fn, data, steps, cfg, device, name, log_every, after_step)
 
 
 def load_state(module, state, what):
@@ -1820,30 +1718,138 @@ def fit_thresholds(model, data, device, samples=32):
 
 
 STATIC = "static world (true present)"  # a reference: the true present copied to every horizon
+ORACLE = "oracle (true present moved)"  # the true present with each vehicle moved on at its true velocity
 FULL = "all occupied"
 HELD = ", held still"  # a model's own present copied to every horizon, e.g. "4D pre-training, held still"
+MOVING_SPEED = 0.5  # m/s: a vehicle slower than this stands still, for the oracle and the motion slope
+FOLLOW_SPEED = MAX_SPEED  # m/s: how far along its path per second the motion slope looks for a car's mass
+
+
+def box_cells(box, cells, t=0.0, grow=0.0, stretch=0.0):
+    """(H, W) bool: the cells whose centre, of cells (H, W, 2) in x and y, lies in the footprint of a box (x, y,
+    z, length, width, height, yaw, vx, vy) moved on for t seconds at its velocity, widened by `grow` m on every
+    side and by `stretch` m more at its front and back."""
+    loc = rotate_yaw(cells - (box[:2] + box[7:9] * t), -box[6])  # (H, W, 2) in the box's own axes
+    along = np.abs(loc[..., 0]) <= box[3] / 2 + grow + stretch
+    return along & (np.abs(loc[..., 1]) <= box[4] / 2 + grow)
+
+
+def shift_cells(grid, dx, dy):
+    """grid (..., H, W) moved by dx cells along x (W) and dy cells along y (H); zeros where it moves off."""
+    H, W = grid.shape[-2:]
+    out = np.zeros_like(grid)
+    to = (Ellipsis, slice(max(dy, 0), H + min(dy, 0)), slice(max(dx, 0), W + min(dx, 0)))
+    out[to] = grid[..., max(-dy, 0) : H + min(-dy, 0), max(-dx, 0) : W + min(-dx, 0)]
+    return out
+
+
+def moving_boxes(boxes):
+    """The rows of a sample's boxes (MAX_BOXES, 9), NaN-padded, that move at MOVING_SPEED or more."""
+    return boxes[np.hypot(boxes[:, 7], boxes[:, 8]) >= MOVING_SPEED]  # NaN rows compare False
+
+
+def moved_present(data, cfg: Config):
+    """The oracle forecast (S, T, D, H, W) bool: the true present (the target of now) with the voxels above the
+    ground of each moving vehicle moved on at its box's velocity, by whole cells, to every horizon; the region
+    moved is the box widened by half a cell's diagonal and stretched by the smear of the fused keyframes. The best
+    a forecast could do from the present knowing every speed (new walls coming into view are still missed)."""
+    present = data["occupancy"][:, 0]  # (S, D, H, W)
+    T = data["occupancy"].shape[1]
+    cells = voxel_centers(cfg)[0, :, :, :2]  # (H, W, 2)
+    grow = math.hypot(*cfg.voxel_size[:2]) / 2
+    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt  # s: the fused target spreads a car over +-smear
+    above = cfg.ground_layer + 1
+    out = np.repeat(present[:, None], T, 1)
+    for s, boxes in enumerate(data["boxes"]):
+        boxes = moving_boxes(boxes)
+        regions = [box_cells(b, cells, 0.0, grow, math.hypot(b[7], b[8]) * smear) for b in boxes]  # M x (H, W)
+        for region in regions:  # every moving vehicle leaves its place first, then each arrives at its next
+            out[s, 1:, above:] &= ~region
+        for box, region in zip(boxes, regions):
+            content = present[s, above:] & region  # (D - above, H, W)
+            for k in range(1, T):
+                dx, dy = np.round(box[7:9] * k * cfg.keyframe_dt / cfg.voxel_size[:2]).astype(int)
+                out[s, k, above:] |= shift_cells(content, dx, dy)
+    return out
+
+
+def motion_slope(occupancy, data, cfg: Config):
+    """What a forecast (S, T, D, H, W), probabilities or bool, knows of the cars' speeds, measured the same way
+    for any model: per horizon k, over every moving vehicle of data's boxes, the least-squares slope of the
+    forecast's displacement on the true one, |v| k dt. The forecast's displacement is that of the centroid,
+    along the car's velocity, of its mass (the occupancy above the ground, summed over height) in one window, the
+    same now and at k: the car's lane, centred on the car now and reaching FOLLOW_SPEED m per second of the
+    horizon and of the fusion's smear each way. 1: every car moved as far as it goes; 0: nothing known of the
+    speeds (held still, or spread evenly both ways). The oracle scores below 1: other cars of the lane, and those
+    that drive into the window, move too, and its shifts are whole cells. Returns [nan, slope at +1, ...]; nan
+    where fewer than two moving cars have mass at both times."""
+    mass = occupancy[:, :, cfg.ground_layer + 1 :].sum(2)  # (S, T, H, W)
+    S, T = mass.shape[:2]
+    cells = voxel_centers(cfg)[0, :, :, :2]  # (H, W, 2)
+    grow = math.hypot(*cfg.voxel_size[:2]) / 2
+    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
+    pairs = [[] for _ in range(T)]  # per horizon, (true, forecast) displacements in m
+    for s in range(S):
+        for box in moving_boxes(data["boxes"][s]):
+            speed = math.hypot(box[7], box[8])
+            rel = cells - box[:2]  # (H, W, 2)
+            along = rel @ box[7:9] / speed  # (H, W): m along the car's velocity
+            across = rel @ [-box[8], box[7]] / speed
+            lane = np.abs(across) <= box[4] / 2 + grow
+            for k in range(1, T):
+                t = k * cfg.keyframe_dt
+                window = lane & (np.abs(along) <= box[3] / 2 + grow + FOLLOW_SPEED * (t + smear))  # (H, W)
+                now = mass[s, 0] * window
+                then = mass[s, k] * window
+                if now.sum() > 0 and then.sum() > 0:
+                    start = (now * along).sum() / now.sum()
+                    end = (then * along).sum() / then.sum()
+                    pairs[k].append((speed * t, end - start))
+    return [least_squares_slope(np.array(p).reshape(-1, 2)) for p in pairs]
+
+
+def least_squares_slope(xy):
+    """The slope of the least-squares line through points (P, 2), nan without two distinct x."""
+    if len(np.unique(xy[:, 0])) < 2:
+        return float("nan")
+    return float(np.polyfit(xy[:, 0], xy[:, 1], 1)[0])
 
 
 def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     """Occupancy IoU per horizon on held-out scenes, over all voxels and over
-    the moving-object band, of the model's forecast; of its own present held
-    still (its "now" probabilities, with its "now" threshold, copied to every
-    horizon: Cam4DOcc's static world, the baseline a forecast has to beat to
-    show it learnt motion); and of two references: the true present copied
-    forward (ground truth, an upper reference, not a rival) and all occupied.
-    A model pre-trained on the "3d" objective has no forecast, only its present
-    held still. Returns {name: metrics}, the probabilities (S, T, D, H, W) and
-    the thresholds."""
+    the moving-object band, and the motion slope, of the model's forecast; of
+    its own present held still (its "now" probabilities, with its "now"
+    threshold, copied to every horizon: Cam4DOcc's static world, the baseline a
+    forecast has to beat to show it learnt motion); and of three references:
+    the oracle (the true present moved by the boxes' velocities, the best a
+    forecast could do), the true present copied forward (ground truth, not a
+    rival) and all occupied. The slope follows the probabilities, the IoU their
+    thresholded voxels. A model pre-trained on the "3d" objective has no
+    forecast, only its present held still. Returns {name: metrics}, the
+    probabilities (S, T, D, H, W) and the thresholds."""
     thresholds = fit_thresholds(model, train_data, device)
     prob = torch.sigmoid(predict(model, eval_data, device)).numpy()  # (S, T, D, H, W)
     occ = eval_data["occupancy"]
     T = occ.shape[1]
-    rows = {}
+    held = np.repeat(prob[:, :1], T, 1)
+    rows = {}  # name -> (the voxels its IoU scores, the occupancy its motion slope follows)
     if objective == "4d":
-        rows["forecast"] = prob > np.array(thresholds)[None, :, None, None, None]
-    rows["held still"] = np.repeat(prob[:, :1] > thresholds[0], T, 1)
-    rows.update({STATIC: np.repeat(occ[:, :1], T, 1), FULL: np.ones_like(occ)})
-    return {name: occupancy_metrics(pred, eval_data) for name, pred in rows.items()}, prob, thresholds
+        rows["forecast"] = (prob > np.array(thresholds)[None, :, None, None, None], prob)
+    rows["held still"] = (held > thresholds[0], held)
+    oracle = moved_present(eval_data, model.cfg)
+    static = np.repeat(occ[:, :1], T, 1)
+    full = np.ones_like(occ)
+    rows.update({ORACLE: (oracle, oracle), STATIC: (static, static), FULL: (full, full)})
+    scores = {}
+    for name, (pred, mass) in rows.items():
+        scores[name] = dict(occupancy_metrics(pred, eval_data), slope=motion_slope(mass, eval_data, model.cfg))
+    return scores, prob, thresholds
+
+
+def moved_vehicles(ids):
+    """The motion oracle (S, T, H, W): the true future footprints of the vehicles that are there now, the others
+    left out. The toy's cars keep their velocities, so these are the vehicles of now moved on at them."""
+    return np.stack([np.where(np.isin(seq, seq[0][seq[0] > 0]), seq, 0) for seq in ids])
 
 
 def fit_motion_thresholds(model, data, device, samples=32):
@@ -1879,9 +1885,8 @@ def evaluate(model: UniWorld, data, device, fit_on):
 
 ARM_COLORS = {"scratch": "gray", "blind": "tab:brown", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue"}
 ARM_COLORS.update({"depth": "tab:green", "depth, then 4D": "tab:olive", "4D, no history": "tab:cyan"})
-ARM_COLORS.update({"no carry": "tab:red", "skip, no motion field": "goldenrod", "no dynamic weight": "teal"})
-ARM_COLORS.update({"no depth loss": "navy", "the paper's design": "tab:purple"})
-BASELINES = {STATIC: "k", FULL: "tab:pink"}  # references, drawn dashed
+ARM_COLORS.update({"the paper's design": "indigo"})
+BASELINES = {STATIC: "k", ORACLE: "tab:purple", FULL: "tab:pink"}  # references, drawn dashed
 ARM_COLORS.update(BASELINES)
 
 
@@ -2010,8 +2015,9 @@ def save_figure(fig, path):
 # -2 standard errors, a tie otherwise.
 
 METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ")
+METRIC_NAMES.update(slope="motion slope")
 LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")  # errors: mAVE is the velocity error in m/s
-PER_HORIZON = dict(occupancy=("iou", "iou_moving"), motion=("iou",))  # a value per horizon, now to +F
+PER_HORIZON = dict(occupancy=("iou", "iou_moving", "slope"), motion=("iou",))  # a value per horizon, now to +F
 SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
 # a tiny budget that runs every step in seconds; its numbers mean nothing
 QUICK = dict(
@@ -2019,6 +2025,7 @@ QUICK = dict(
 )
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
 EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
+CHECKPOINTS = (1, 3, 9)  # convergence scores each fine-tuning run after these multiples of the demo's steps
 S = "scratch"
 BL = "blind"
 P3 = "3D pre-training"
@@ -2035,45 +2042,49 @@ ARMS = {  # name -> (pre-training objectives in turn, for the same total steps; 
     **{f"{n} keyframe{'s' * (n > 1)}": (("3d",), dict(fused_keyframes=n)) for n in (1, 3, 5)},
     "3, moving cars moved": (("3d",), dict(move_cars=True)),
     "plain BCE": (("4d",), dict(focal_alpha=0.5, focal_gamma=0.0)),  # = BCE / 2
-    # the levers, each left out in turn, and all of them: the paper's design
-    "no carry": (("4d",), dict(carry=False)),
-    "skip, no motion field": (("4d",), dict(max_shift=(0, 0))),
-    "no dynamic weight": (("4d",), dict(dynamic_weight=1.0)),
-    "no depth loss": (("4d",), dict(depth_weight=0.0)),
-    "the paper's design": (("4d",), dict(carry=False, dynamic_weight=1.0, depth_weight=0.0)),
+    "the paper's design": (("4d",), dict(depth_weight=0.0)),  # the default without its one addition
 }
-LEVERS = ("no carry", "skip, no motion field", "no dynamic weight", "no depth loss", "the paper's design")
+PAPER = "the paper's design"
 EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), tasks, seeds by default)
     "demo": ((P4, S, BL), None, TASKS, 1),
     "label-efficiency": ((S, P3, P4), FRACTIONS, TASKS, 3),
     "3d-vs-4d": ((S, BL, P3, P4, "4D, no history"), None, TASKS, 5),
-    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 4),  # 5 seeds took 15.4 min on a slow day
+    "depth": ((S, DE, "depth, then 4D", P3, P4), None, TASKS, 4),
+    "convergence": ((S, P4), None, ("semantic", "detection"), 3),
     "fusion-frames": ((S, "1 keyframe", "3 keyframes", "5 keyframes", "3, moving cars moved"), None, TASKS, 3),
     "loss": ((S, P4, "plain BCE"), None, TASKS, 5),
-    "levers": ((P4, *LEVERS), None, (), 4),  # pre-training only
+    "deviations": ((P4, PAPER), None, TASKS, 4),  # what the default's addition to the paper buys
 }
 HEADLINE = (("semantic", "miou"), ("detection", "map"), ("motion", "iou", -1))  # -1: the last horizon, +1.5 s
 MOVING = (("occupancy", "iou_moving", -2), ("occupancy", "iou_moving", -1))  # the band at +1.0 s and +1.5 s
 GRID = (("occupancy", "iou", -1),)  # all voxels at +1.5 s
+SLOPE = (("occupancy", "slope", -1),)  # the motion slope at +1.5 s
 HISTORY = (("detection", "mAVE"),)
 MOTION = (("motion", "iou", -1), ("motion", "vpq"))
-# the paper's numbers for the claims
-HELPS = "BEVFormer mAP 0.416 -> 0.432 (Table 2); BEVerse future IoU 38.7 -> 40.5, VPQ 33.3 -> 35.0 (Table 1)"
-MOTION_4D = "BEVerse future IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, 3D -> 4D pre-training (Table 1)"
+CURVE = tuple((task, metric, k) for task, metric in HEADLINE[:2] + (("detection", "nds"),) for k in (0, -1))
+# the paper's numbers for the claims; a dict gives one per task
+HELPS = dict(
+    semantic="Occ3D mIoU 42.78 -> 45.92, BEVStereo + UniWorld-3D (Table 4)",
+    detection="BEVFormer mAP 0.416 -> 0.432, NDS 0.517 -> 0.530, + UniWorld-4D (Table 2)",
+    motion="BEVerse IoU 38.7 -> 40.5, VPQ 33.3 -> 35.0, + UniWorld-4D (Table 1)",
+)
+MOTION_4D = "BEVerse IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, UniWorld-3D -> 4D (Table 1)"
 LABELS_75 = "UniWorld-3D with 75% of the labels matches BEVFormer with all of them (Fig. 4)"
 DD3D = "DETR3D: DD3D depth pre-training 0.412 mAP, DD3D + UniWorld-3D 0.431 (Table 3)"
+FIRST_EPOCH = "BEVFormer on FCOS3D: +4% NDS at the first epoch from Occ-BEV pre-training (Fig. 3)"
 SEEING = [(S, BL, HEADLINE, ""), (P4, BL, HEADLINE, "")]  # what a score owes to seeing, above the layout prior
+KNOWS = [(P4, P4 + HELD, MOVING + SLOPE, "")]  # the forecast against its own present held still
 CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, or (arm, label fraction)
-    "demo": [(P4, S, HEADLINE + MOTION[1:], HELPS), *SEEING, (P4, P4 + HELD, MOVING, "")],
+    "demo": [(P4, S, HEADLINE + MOTION[1:], HELPS), *SEEING, *KNOWS],
     "label-efficiency": [((arm, 0.5), (S, 1.0), HEADLINE, LABELS_75) for arm in (P3, P4)]
     + [((P4, x), (S, x), HEADLINE, HELPS) for x in FRACTIONS]
     + [(P4, P3, MOTION, MOTION_4D)],
     "3d-vs-4d": [
-        (P4, P4 + HELD, MOVING, ""),
+        *KNOWS,
         (P4, P3 + HELD, MOVING[1:] + GRID, ""),
         (P4, P3, MOTION, MOTION_4D),
-        (P3, P4, HEADLINE[1:2], "mAP 0.438 (3D), 0.432 (4D)"),
-        (P4, "4D, no history", MOVING[1:] + HISTORY + MOTION, ""),
+        (P3, P4, HEADLINE[1:2], "BEVFormer mAP 0.438 (3D), 0.432 (4D) (Table 2)"),
+        (P4, "4D, no history", MOVING[1:] + SLOPE + HISTORY + MOTION, ""),
         (P4, S, HEADLINE, HELPS),
         *SEEING,
     ],
@@ -2083,13 +2094,17 @@ CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, 
         (P3, DE, HEADLINE, DD3D),
         (DE, S, HEADLINE, ""),
     ],
+    "convergence": [(P4, S, CURVE, FIRST_EPOCH)],
     "fusion-frames": [
-        ("3 keyframes", "1 keyframe", HEADLINE, "mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
-        ("3 keyframes", "5 keyframes", HEADLINE, "mAP 0.438 (3 keyframes), 0.429 (5) (Table 5)"),
-        ("3, moving cars moved", "3 keyframes", HEADLINE, "mAP 0.438 -> 0.445 with labelled fusion (Table 7)"),
+        ("3 keyframes", "1 keyframe", HEADLINE, "BEVFormer mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
+        ("3 keyframes", "5 keyframes", HEADLINE, "BEVFormer mAP 0.438 (3 keyframes), 0.429 (5) (Table 5)"),
+        ("3, moving cars moved", "3 keyframes", HEADLINE, "BEVFormer mAP 0.438 -> 0.445, labelled fusion (Table 7)"),
     ],
     "loss": [(P4, "plain BCE", HEADLINE, "")],  # the focal loss against BCE
-    "levers": [(P4, arm, MOVING[1:] + GRID, "") for arm in LEVERS] + [(arm, arm + HELD, MOVING, "") for arm in LEVERS],
+    "deviations": [
+        (P4, PAPER, (("occupancy", "iou_moving", 0),) + MOVING[1:] + GRID + SLOPE + HEADLINE, ""),
+        *[(arm, arm + HELD, MOVING[1:] + SLOPE, "") for arm in (P4, PAPER)],
+    ],
 }
 
 
@@ -2104,7 +2119,7 @@ def experiment_claims(name, cfg: Config):
                 default = cfg.label_fraction if task in TASKS else None
                 arm, fraction = arm if isinstance(arm, tuple) else (arm, default)
                 entries.append((task, fraction, arm, metric, index[0] if index else None))
-            out.append((*entries, paper))
+            out.append((*entries, paper.get(task, "") if isinstance(paper, dict) else paper))
     return out
 
 
@@ -2121,14 +2136,15 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
     start = time.time()
     lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes", "motion"), workers) if tasks else {}
     ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
-    labels = ("occupancy", "seen_free", "lidar_depth")  # every pre-training target (pretraining_labels)
+    labels = ("occupancy", "lidar_depth")  # every pre-training target (pretraining_labels)
     pools = {}  # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
     for key in {label_config(arm) for arm in arms if ARMS[arm][0]}:
         pool_cfg = dataclasses.replace(cfg, **dict(key))
         pools[key] = build_dataset(pool_cfg, scene_seeds(cfg, "pretrain"), labels, workers)
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
     held = np.repeat(ev["motion"][:, :1], ev["motion"].shape[1], 1)  # the vehicles now, held still
-    rows = {("motion", None, STATIC): motion_metrics(held, ev["motion"])}
+    rows = {("motion", None, ORACLE): motion_metrics(moved_vehicles(ev["motion"]), ev["motion"])}
+    rows["motion", None, STATIC] = motion_metrics(held, ev["motion"])
     states = {}
     models = {}
     for arm in arms:  # pre-training, each objective in turn, for the same total number of steps
@@ -2146,13 +2162,29 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
             names = {"forecast": arm, "held still": arm + HELD}
             rows.update({("occupancy", None, names.get(k, k)): metrics for k, metrics in scores.items()})
             models["occupancy"] = model
-    for arm, fraction, task in itertools.product(arms, fractions, tasks):  # fine-tuning
+    checkpoints = [n * cfg.finetune_steps for n in (CHECKPOINTS if name == "convergence" else (1,))]
+    for arm, fraction, task in itertools.product(arms, fractions, tasks):  # fine-tuning, scored at each checkpoint
         c = dataclasses.replace(cfg, **ARMS[arm][1])
         part = subset(lab, fraction)
-        models[task], loss = finetune(c, part, task, states.get(arm), device, log_every=log_every)
-        metrics = evaluate(models[task], ev, device, part)
+        scores = []
+        score = functools.partial(score_at, checkpoints, scores, ev, device, part)
+        models[task], loss = finetune(c, part, task, states.get(arm), device, checkpoints[-1], log_every, score)
+        metrics = scores[0] if len(scores) == 1 else over_checkpoints(scores, checkpoints)
         rows[task, fraction, arm] = dict(metrics, scenes=len(set(part["scene"].tolist())), loss=loss)
     return rows, ev, models
+
+
+def score_at(checkpoints, scores, data, device, fit_on, step, model):
+    """after_step of a fine-tuning run: at each of the checkpoints (steps), append the model's metrics on data."""
+    if step in checkpoints:
+        scores.append(evaluate(model, data, device, fit_on))
+        model.train()  # evaluate left it in eval mode
+
+
+def over_checkpoints(scores, checkpoints):
+    """The metrics of several checkpoints as one dict of lists (metrics that are dicts left out), with the steps."""
+    lists = {k: [s[k] for s in scores] for k, v in scores[0].items() if not isinstance(v, dict)}
+    return dict(lists, steps=checkpoints)
 
 
 def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
@@ -2160,7 +2192,7 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
     figures."""
     start = time.time()
     demo = name == "demo"
-    steps = cfg.finetune_steps * (1 if demo else EXPERIMENT_FINETUNE)
+    steps = cfg.finetune_steps * (1 if name in ("demo", "convergence") else EXPERIMENT_FINETUNE)
     runs = []
     for s in range(seeds):
         c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=steps)
@@ -2171,13 +2203,13 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
     claims = judge(experiment_claims(name, cfg), runs, cfg)
     print_results(summary, seeds, cfg)
     print_claims(claims)
-    folder = out if demo else os.path.join(out, name)
+    folder = out if demo else os.path.join(out, f"{name}-{cfg.seed}-{cfg.seed + seeds - 1}")
     if demo:
         demo_figures(cfg, runs[0], ev, models, folder, device)
     else:
         save_figure(plot_experiment(name, summary, seeds, cfg), os.path.join(folder, f"{name}.png"))
     res = dict(experiment=name, seeds=seeds, seconds=round(time.time() - start, 1), config=dataclasses.asdict(cfg))
-    res.update(claims=claims, runs=[records(rows) for rows in runs])
+    res.update(claims=claims, runs=[records(rows, keep_loss=demo) for rows in runs])  # the demo plots its losses
     write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
     print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
@@ -2194,9 +2226,13 @@ def summarize(runs):
     return summary
 
 
-def records(table):
-    """{(task, fraction, arm): metrics} -> a list of dicts, for JSON."""
-    return [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
+def records(table, keep_loss=True):
+    """{(task, fraction, arm): metrics} -> a list of dicts, for JSON; without the loss histories unless keep_loss."""
+    out = [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
+    for row in out:
+        if not keep_loss:
+            row.pop("loss", None)
+    return out
 
 
 def percent(fraction):
@@ -2209,18 +2245,37 @@ def labels_text(fraction):
     return "" if fraction is None else f"{percent(fraction)} labels"
 
 
+def row_name(task, arm, other=None):
+    """How an entry reads in the tables and claims: on the occupancy rows a pre-trained model's forecast, or its
+    present held still ("its own" when `other` is its forecast); elsewhere the arm's name."""
+    model = arm.removesuffix(HELD)
+    if task != "occupancy" or model in BASELINES:
+        return arm
+    short = {P3: "the 3D", P4: "the 4D"}.get(model)  # the forecast of the 4D model is "the 4D forecast"
+    if arm == model:
+        return f"{short} forecast" if short else f"the forecast of {model}"
+    if other == model:
+        return "its own present held still"
+    return f"{short} model's present held still" if short else f"the present of {model}, held still"
+
+
 def claim_text(a, b, cfg: Config):
     """What the claim "entry a beats entry b" compares, e.g. "4D pre-training vs scratch, semantic mIoU, 25%
     labels"."""
     task, fraction_a, arm_a, metric, k = a
     fraction_b, arm_b = b[1], b[2]
     what = f"{task} {METRIC_NAMES.get(metric, metric)}"
-    if k is not None:
-        what += f" at +{(k % (1 + cfg.future_frames)) * cfg.keyframe_dt:.1f} s"
+    horizon = None if k is None else k % (1 + cfg.future_frames)
+    if horizon == 0 and metric in PER_HORIZON.get(task, ()):
+        what += " now"
+    elif k is not None and metric in PER_HORIZON.get(task, ()):
+        what += f" at +{horizon * cfg.keyframe_dt:.1f} s"
+    elif k is not None:  # a score over the fine-tuning checkpoints (convergence)
+        what += f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps"
     if fraction_a != fraction_b:
         return f"{arm_a} with {percent(fraction_a)} of the labels vs {arm_b} with {percent(fraction_b)}, {what}"
     labels = "" if fraction_a is None else f", {labels_text(fraction_a)}"
-    return f"{arm_a} vs {arm_b}, {what}{labels}"
+    return f"{row_name(task, arm_a)} vs {row_name(task, arm_b, arm_a)}, {what}{labels}"
 
 
 def judge(claims, runs, cfg: Config):
@@ -2239,7 +2294,7 @@ def judge(claims, runs, cfg: Config):
         else:
             verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
         mean_a, mean_b = values.mean(1).tolist()
-        claim = dict(verdict=verdict, claim=claim_text(a, b, cfg), arm=a[2], a=mean_a, b=mean_b)
+        claim = dict(verdict=verdict, claim=claim_text(a, b, cfg), arm=row_name(a[0], a[2]), a=mean_a, b=mean_b)
         out.append(dict(claim, diff=float(d.mean()), se=se, seeds=len(d), paper=paper))
     return out
 
@@ -2272,97 +2327,136 @@ def print_claims(claims):
 
 
 def value_text(mean, std, seeds):
-    """A mean, with its std over the seeds when there are several."""
+    """A mean, with its std over the seeds when there are several; "—" for none (nan)."""
+    if math.isnan(mean):
+        return "—"
     return f"{mean:.3f}" + (f"±{std:.3f}" if seeds > 1 else "")
 
 
 def table_rows(summary, metrics):
     """(task, label fraction, arm, metric, means, stds) of the entries of summary that have one of `metrics`
-    {task: names}, in the order of `metrics`, then of the summary."""
+    {task: names}, in the order of `metrics`, then of the summary, the references (BASELINES) last."""
+    entries = sorted(summary.items(), key=lambda item: item[0][2] in BASELINES)
     for task, names in metrics.items():
         for metric in names:
-            for (t, fraction, arm), values in summary.items():
+            for (t, fraction, arm), values in entries:
                 if t == task and metric in values:
                     yield task, fraction, arm, metric, *values[metric]
 
 
+def print_rows(summary, metrics, header, seeds):
+    """One line per entry and metric of summary, a column per element of its list-valued metrics."""
+    width = max(14 if seeds > 1 else 8, *(len(h) + 2 for h in header))
+    print(f"  {'':<68}" + "".join(f"{h:>{width}}" for h in header))
+    for task, fraction, arm, metric, mean, std in table_rows(summary, metrics):
+        if not isinstance(mean, list):  # a single number: the references' VPQ next to the convergence curves
+            continue
+        what = f"{task} {METRIC_NAMES.get(metric, metric)} {labels_text(fraction)}"
+        cells = [value_text(m, s, seeds) for m, s in zip(mean, std)]
+        if arm in (STATIC, ORACLE) and metric != "slope" and header[0] == "now":  # now, both are the target
+            cells[0] = "= target"
+        print(f"  {what:<32}{row_name(task, arm):<36}" + "".join(f"{c:>{width}}" for c in cells))
+
+
 def print_results(summary, seeds, cfg: Config):
-    """The held-out means (± std over the seeds) in two tables: the metrics per horizon, then the single numbers."""
+    """The held-out means (± std over the seeds) in two tables: the metrics per horizon, then the single numbers
+    (per fine-tuning checkpoint, for convergence)."""
     T = 1 + cfg.future_frames
-    width = 14 if seeds > 1 else 8
     horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, T)]
     spread = " ± std" if seeds > 1 else ""
     print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
-    print(f"  {'':<62}" + "".join(f"{h:>{width}}" for h in horizons))
-    for task, fraction, arm, metric, mean, std in table_rows(summary, PER_HORIZON):
-        what = f"{task} {METRIC_NAMES[metric]} {labels_text(fraction)}"
-        cells = [value_text(m, s, seeds) for m, s in zip(mean, std)]
-        if arm == STATIC:  # the true present copied: at "now" it is the target itself
-            cells[0] = "= target"
-        print(f"  {what:<32}{arm:<30}" + "".join(f"{c:>{width}}" for c in cells))
+    print_rows(summary, PER_HORIZON, horizons, seeds)
+    band = summary.get(("occupancy", None, FULL))
+    if band:
+        share = band["iou_moving"][0][-1]
+        print(f"  (all occupied scores {share:.3f} in the band at {horizons[-1]}: its IoU there is the share of the")
+        print("  band's voxels that are occupied, high because the fused LiDAR smears every moving car along its path)")
+    steps = [v["steps"][0] for v in summary.values() if "steps" in v]
+    if steps:
+        print("\nOver the fine-tuning steps (mAVE: the velocity error in m/s, lower is better):")
+        print_rows(summary, SINGLE, [f"{n:.0f} steps" for n in steps[0]], seeds)
+        return
     columns = [(task, metric) for task, names in SINGLE.items() for metric in names]
     columns = [(t, m) for t, m in columns if any(k[0] == t and m in v for k, v in summary.items())]
     print("\nSingle numbers (mAVE: the velocity error in m/s, lower is better):")
-    print(f"  {'':<62}" + "".join(f"{METRIC_NAMES.get(m, m):>{width}}" for _, m in columns))
+    width = 14 if seeds > 1 else 8
+    print(f"  {'':<68}" + "".join(f"{METRIC_NAMES.get(m, m):>{width}}" for _, m in columns))
     for fraction, arm in dict.fromkeys((k[1], k[2]) for k in summary if k[0] in SINGLE):
         found = [summary.get((task, fraction, arm), {}).get(metric) for task, metric in columns]
         cells = ["" if v is None else value_text(*v, seeds) for v in found]
-        print(f"  {labels_text(fraction):<32}{arm:<30}" + "".join(f"{c:>{width}}" for c in cells))
+        print(f"  {labels_text(fraction):<32}{arm:<36}" + "".join(f"{c:>{width}}" for c in cells))
 
 
-HEADLINES = (  # the README's first table, pooled over every set of seeds: (experiment, claim, the paper's number)
-    ("3d-vs-4d", "4D pre-training vs scratch, semantic mIoU, 25% labels", "Occ3D: +3% mIoU over BEVStereo (Table 4)"),
-    ("3d-vs-4d", "4D pre-training vs scratch, detection mAP, 25% labels", "BEVFormer 0.416 -> 0.432 mAP (Table 2)"),
-    ("3d-vs-4d", "4D pre-training vs scratch, motion IoU at +1.5 s, 25% labels", "BEVerse 38.7 -> 40.5 IoU (Table 1)"),
-    ("3d-vs-4d", "4D pre-training vs blind, detection mAP, 25% labels", ""),
-    ("label-efficiency", "4D pre-training with 50% of the labels vs scratch with 100%, detection mAP", LABELS_75),
-    ("depth", "depth, then 4D vs depth, detection mAP, 25% labels", "DD3D 0.412 -> DD3D + UniWorld-3D 0.431 mAP"),
-    ("3d-vs-4d", "4D pre-training vs 4D pre-training, held still, occupancy moving-object IoU at +1.5 s", ""),
-    ("3d-vs-4d", "4D pre-training vs 3D pre-training, held still, occupancy moving-object IoU at +1.5 s", ""),
-    ("3d-vs-4d", "4D pre-training vs 3D pre-training, held still, occupancy IoU at +1.5 s", ""),
-    ("3d-vs-4d", "4D pre-training vs 3D pre-training, motion IoU at +1.5 s, 25% labels", "BEVerse 39.4 -> 40.5 IoU"),
-    ("3d-vs-4d", "3D pre-training vs 4D pre-training, detection mAP, 25% labels", "mAP 0.438 (3D), 0.432 (4D)"),
-    ("fusion-frames", "3 keyframes vs 1 keyframe, detection mAP, 25% labels", "mAP 0.417 (1), 0.438 (3) (Table 5)"),
+HEADLINES = (  # the README's table: (experiment, claim), judged over the seeds of every results file pooled
+    ("3d-vs-4d", "4D pre-training vs scratch, semantic mIoU, 25% labels"),
+    ("3d-vs-4d", "4D pre-training vs scratch, detection mAP, 25% labels"),
+    ("3d-vs-4d", "4D pre-training vs scratch, motion IoU at +1.5 s, 25% labels"),
+    ("3d-vs-4d", "4D pre-training vs blind, detection mAP, 25% labels"),
+    ("label-efficiency", "4D pre-training with 50% of the labels vs scratch with 100%, detection mAP"),
+    ("depth", "depth, then 4D vs depth, detection mAP, 25% labels"),
+    ("convergence", "4D pre-training vs scratch, detection NDS after 40 steps"),
+    ("3d-vs-4d", "the 4D forecast vs its own present held still, occupancy moving-object IoU at +1.5 s"),
+    ("3d-vs-4d", "the 4D forecast vs its own present held still, occupancy motion slope at +1.5 s"),
+    ("3d-vs-4d", "4D pre-training vs 3D pre-training, motion IoU at +1.5 s, 25% labels"),
+    ("3d-vs-4d", "3D pre-training vs 4D pre-training, detection mAP, 25% labels"),
+    ("fusion-frames", "3 keyframes vs 1 keyframe, detection mAP, 25% labels"),
 )
 
 
 def load_runs(folders):
-    """{experiment: [(folder, Config, runs)]} from every FOLDER/NAME/results.json; runs: one table per seed."""
+    """{experiment: [(the command that made it, Config, runs)]} from every FOLDER/*/results.json, one entry per
+    file (a set of seeds); runs: one table per seed."""
     found = {}
-    for folder in folders:
-        for path in sorted(glob.glob(os.path.join(folder, "*", "results.json"))):
-            res = json.load(open(path))
-            cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["config"].items()})
-            runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
-            found.setdefault(res["experiment"], []).append((folder, cfg, runs))
+    defaults = json.loads(json.dumps(dataclasses.asdict(Config())))  # tuples as lists, as in the files
+    for path in sorted(p for folder in folders for p in glob.glob(os.path.join(folder, "*", "results.json"))):
+        res = json.load(open(path))
+        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["config"].items()})
+        runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
+        config = res["config"]
+        changed = [k for k in config if k != "seed" and config[k] != defaults[k]]
+        settings = " ".join(f"{k}={json.dumps(config[k], separators=(',', ':'))}" for k in changed)
+        command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']}"
+        command += f" --set {settings}" * bool(changed)
+        found.setdefault(res["experiment"], []).append((command, cfg, runs))
     return found
 
 
+def markdown_row(cells):
+    """A row of a markdown table."""
+    return "| " + " | ".join(cells) + " |"
+
+
 def results_table(folders):
-    """The README's tables, from FOLDER/NAME/results.json of every folder: the headline claims judged over the
-    seeds of all folders together, then every claim, judged at each folder's seeds and at all of them pooled."""
-    judged = {}  # experiment -> {folder: its claims judged, and "pooled": over the seeds of all folders}
+    """The results document, markdown, from FOLDER/*/results.json of every folder: the headline claims judged over
+    the seeds of every file together, then each experiment's claims judged at each file's seeds and pooled."""
+    judged = {}  # experiment -> {command: its claims judged, and "pooled": over the seeds of every file}
     for name, sets in load_runs(folders).items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
-        judged[name] = {folder: judge(claims, runs, cfg) for folder, _, runs in sets}
+        judged[name] = {command: judge(claims, runs, cfg) for command, _, runs in sets}
         judged[name]["pooled"] = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
-    print("| claim | the paper | the toy: a vs b | paired difference ± s.e. over the seeds: verdict | run |")
-    print("|---|---|---|---|---|")
-    for name, text, paper in HEADLINES:
+    command = f"python uniworld.py --table {' '.join(folders)} --write FILE"
+    lines = ["# Results", "", f"Written by `{command}` from the results.json files of those folders, made by the"]
+    lines += ["commands listed with each experiment. On held-out scenes; each claim is decided on the per-seed paired"]
+    lines += ["differences of its two entries: holds above 2 standard errors, fails below -2, a tie between.", ""]
+    lines += ["## Headline", "", markdown_row(["claim", "the paper", "the toy: a vs b", "paired difference ± s.e."])]
+    lines += [markdown_row(["---"] * 4)]
+    for name, text in HEADLINES:
         for c in judged.get(name, {}).get("pooled", []):
             if c["claim"] == text:
-                print(f"| {text} | {paper or '—'} | {c['a']:.3f} vs {c['b']:.3f} | {verdict_text(c)} | `{name}` |")
-    columns = list(folders) + ["pooled"]
-    print("\n| claim | the paper | " + " | ".join(f"seeds of `{f}`" for f in folders) + " | pooled | run |")
-    print("|---" * (len(columns) + 3) + "|")
+                numbers = f"{c['a']:.3f} vs {c['b']:.3f}"
+                lines.append(markdown_row([text, c["paper"] or "—", numbers, verdict_text(c)]))
     for name, by_set in judged.items():
+        sets = list(by_set)[:-1]  # the commands; "pooled" is last
+        lines += ["", f"## `{name}`", ""] + [f"- set {i + 1}: `python uniworld.py {s}`" for i, s in enumerate(sets)]
+        header = ["claim", "the paper"] + [f"set {i + 1}" for i in range(len(sets))] + ["pooled"]
+        lines += ["", markdown_row(header), markdown_row(["---"] * len(header))]
         paper = None
         for i, c in enumerate(by_set["pooled"]):
-            cells = [verdict_text(by_set[f][i]) if f in by_set else "—" for f in columns]
             shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
             paper = c["paper"]
-            print(f"| {c['claim']} | {shown} | " + " | ".join(cells) + f" | `{name}` |")
+            lines.append(markdown_row([c["claim"], shown] + [verdict_text(by_set[s][i]) for s in sets + ["pooled"]]))
+    return "\n".join(lines) + "\n"
 
 
 def demo_figures(cfg: Config, rows, ev, models, folder, device):
@@ -2387,17 +2481,30 @@ def plot_experiment(name, summary, seeds, cfg: Config):
     still hatched //, a reference hatched .."""
     import matplotlib.pyplot as plt
 
-    panels = [p for p in HEADLINE + (("occupancy", "iou_moving"),) if any(k[0] == p[0] for k in summary)]
+    panels = [p for p in HEADLINE if any(k[0] == p[0] and k[1] for k in summary)]  # the tasks fine-tuned
+    if any(k[0] == "occupancy" and k[2] not in BASELINES for k in summary):  # and the pre-trained models' band
+        panels.append(("occupancy", "iou_moving"))
     fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 4.6), squeeze=False)
     for ax, (task, metric, *_) in zip(axes[0], panels):
         keys = [k for k in summary if k[0] == task and metric in summary[k]]
+        names = [f"{k[2]}, {labels_text(k[1])}" if k[1] else row_name(*k[::2]) for k in keys]
         for i, key in enumerate(keys):
-            mean, std = (np.ravel(v)[-1] for v in summary[key][metric])
+            mean, std = summary[key][metric]
             style = arm_style(key[2])
+            if "steps" in summary[key]:  # convergence: the score over the fine-tuning steps
+                ax.errorbar(summary[key]["steps"][0], mean, std, marker="o", capsize=3, label=names[i], **style)
+                continue
             hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
-            ax.bar(i, mean, yerr=std, capsize=3, color=style["color"], hatch=hatch, edgecolor="k", lw=0.5)
-        names = [f"{k[2]}, {labels_text(k[1])}" if k[1] else k[2] for k in keys]
-        ax.set_xticks(range(len(keys)), names, rotation=60, ha="right", fontsize=8)
+            bar = dict(yerr=np.ravel(std)[-1], capsize=3, color=style["color"], hatch=hatch, edgecolor="k", lw=0.5)
+            ax.bar(i, np.ravel(mean)[-1], **bar)
+        if ax.get_legend_handles_labels()[0]:
+            steps = summary[keys[0]]["steps"][0]
+            ax.set(xlabel="fine-tuning steps", xscale="log")
+            ax.set_xticks(steps, [f"{s:.0f}" for s in steps])
+            ax.minorticks_off()
+            ax.legend(fontsize=8)
+        else:
+            ax.set_xticks(range(len(keys)), names, rotation=60, ha="right", fontsize=8)
         at = f" at +{cfg.future_frames * cfg.keyframe_dt:.1f} s" if task in PER_HORIZON else ""
         ax.set(title=f"{task} {METRIC_NAMES[metric]}{at}", ylabel=METRIC_NAMES[metric])
     fig.suptitle(f"{name}: held-out scenes, mean and std over {seeds} seed(s)")
@@ -2449,11 +2556,12 @@ def main(argv=None):
     add("--experiment", choices=[e for e in EXPERIMENTS if e != "demo"], help="one of the paper's experiments")
     add("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
     add("--bench", action="store_true", help="time rendering and the training step, against the machine's limit")
-    add("--table", nargs="+", metavar="DIR", help="print the README's tables from DIR/*/results.json, pooled")
+    add("--table", nargs="+", metavar="DIR", help="print the results document from DIR/*/results.json, pooled")
+    add("--write", metavar="FILE", help="with --table: write the document to FILE instead of printing it")
     add("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
     add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 3 to 5, see EXPERIMENTS)")
     add("--device", default="cpu", help="torch device: cpu (default) or cuda")
-    add("--out", help="output folder (default runs/demo, runs/experiments)")
+    add("--out", help="output folder (default runs/demo; an experiment writes OUT/NAME-SEED-LASTSEED, OUT runs)")
     add("--workers", type=int, default=2, help="processes that render scenes (default 2)")
     add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
@@ -2479,7 +2587,7 @@ def main(argv=None):
         parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
     if args.demo or args.experiment:
         name = "demo" if args.demo else args.experiment
-        folder = args.out or ("runs/demo" if args.demo else "runs/experiments")
+        folder = args.out or ("runs/demo" if args.demo else "runs")
         seeds = args.seeds or (1 if args.quick else EXPERIMENTS[name][3])
         run_experiment(name, cfg, seeds, folder, args.device, args.workers)
     elif args.make_data:
@@ -2488,7 +2596,12 @@ def main(argv=None):
     elif args.bench:
         run_bench(cfg)
     elif args.table:
-        results_table(args.table)
+        text = results_table(args.table)
+        if args.write:
+            write_atomic(args.write, lambda p: open(p, "w").write(text))
+            print(f"wrote {args.write}")
+        else:
+            print(text, end="")
     else:
         parser.print_help()
 
