@@ -256,6 +256,11 @@ def rotate_yaw(v, yaw):
     return np.stack(xy + ([np.broadcast_to(v[..., 2], xy[0].shape)] if v.shape[-1] == 3 else []), -1)
 
 
+def transform(a2b, points):
+    """Points (..., 3) in frame a -> frame b, by the 4 x 4 transform a2b."""
+    return points @ a2b[:3, :3].T + a2b[:3, 3]
+
+
 def road_to_world(scene: Scene, s, l):
     """Road coordinates (arrays) -> world xy, shape (..., 2)."""
     return scene.road_origin + rotate_yaw(np.stack(np.broadcast_arrays(s, l), -1).astype(float), scene.road_yaw)
@@ -644,7 +649,7 @@ def cached_sweep(scene: Scene, sweep, cfg: Config, cache):
         ranges, cls, box = lidar_cast(scene, t, cfg)
         points, cls, box = lidar_returns(ranges, cls, box, cfg)
         pose = ego_pose(scene, t)
-        cache[sweep] = (points @ pose[:3, :3].T + pose[:3, 3], cls, box, ranges)  # ego(t) -> world
+        cache[sweep] = (transform(pose, points), cls, box, ranges)  # ego(t) -> world
     return cache[sweep]
 
 
@@ -674,7 +679,7 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
             world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
         points.append(world)
         labels.append(c)
-    points = np.concatenate(points) @ world2ego[:3, :3].T + world2ego[:3, 3]  # world -> ego(ego_kf)
+    points = transform(world2ego, np.concatenate(points))  # world -> ego(ego_kf)
     return (points, np.concatenate(labels)) if with_labels else points
 
 
@@ -683,12 +688,18 @@ def voxelize(points, cfg: Config):
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"voxelize expects points of shape (P, 3), got {points.shape}")
+    grid = np.zeros(cfg.grid_shape, bool)
+    grid[voxel_index(points, cfg)[0]] = True
+    return grid
+
+
+def voxel_index(points, cfg: Config):
+    """The voxel of every point (P, 3) that lies in the grid, as a (z, y, x) index tuple, and which points those
+    are (P,) bool."""
     D, H, W = cfg.grid_shape
     idx = np.floor((points - cfg.pc_range[:3]) / cfg.voxel_size).astype(np.int64)  # (P, 3) as (ix, iy, iz)
     inside = np.all((idx >= 0) & (idx < [W, H, D]), axis=1)  # floor, not truncation: -0.3 is -1, dropped
-    grid = np.zeros(cfg.grid_shape, bool)
-    grid[idx[inside, 2], idx[inside, 1], idx[inside, 0]] = True
-    return grid
+    return (idx[inside, 2], idx[inside, 1], idx[inside, 0]), inside
 
 
 def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
@@ -710,7 +721,7 @@ def seen_free(scene: Scene, kf, cfg: Config, cache=None):
     beam) is not. Label-free, like the occupancy: the sweep's own ranges."""
     cache = {} if cache is None else cache
     pose_kf = ego_pose(scene, kf * cfg.keyframe_dt)
-    centres = voxel_centers(cfg) @ pose_kf[:3, :3].T + pose_kf[:3, 3]  # (D, H, W, 3) world
+    centres = transform(pose_kf, voxel_centers(cfg))  # (D, H, W, 3) world
     top, bottom = cfg.lidar_elevation
     n = cfg.lidar_azimuths
     out = []
@@ -754,16 +765,22 @@ def voxel_centers(cfg: Config):
 
 def box_ids(scene: Scene, t, points, keep):
     """1 + the index of the box (of those where `keep` (J,) is true) that holds each world point of points
-    (..., 3) at time t; 0 where none does. A box holds its lower faces, not its upper ones."""
-    centers = boxes_at(scene, t)
+    (..., 3) at time t; 0 where none does."""
+    return boxes_holding(boxes_at(scene, t), scene.box_half, scene.box_yaw, points, keep)
+
+
+def boxes_holding(centers, half, yaw, points, keep):
+    """1 + the index of the box (centres (J, 3), half extents (J, 3) and yaws (J,); of those where `keep` (J,) is
+    true) that holds each point of points (..., 3); 0 where none does. A box holds its lower faces, not its upper
+    ones."""
     ids = np.zeros(points.shape[:-1], np.int64)
     flat = points.reshape(-1, 3)
     middle = flat.mean(0)
     reach = np.linalg.norm(flat - middle, axis=1).max()
-    near = keep & (np.linalg.norm(centers - middle, axis=1) < reach + np.linalg.norm(scene.box_half, axis=1))
+    near = keep & (np.linalg.norm(centers - middle, axis=1) < reach + np.linalg.norm(half, axis=1))
     for j in np.nonzero(near)[0]:  # the boxes that can reach the points
-        loc = rotate_yaw(points - centers[j], -scene.box_yaw[j])  # the points in the box's frame
-        ids[np.all((loc >= -scene.box_half[j]) & (loc < scene.box_half[j]), -1)] = j + 1
+        loc = rotate_yaw(points - centers[j], -yaw[j])  # the points in the box's frame
+        ids[np.all((loc >= -half[j]) & (loc < half[j]), -1)] = j + 1
     return ids
 
 
@@ -772,7 +789,7 @@ def label_grid(scene: Scene, t, ego2world, cfg: Config, moving_only=False):
     where they are at time t and the grid in the ego frame `ego2world`. The
     ground layer takes the ground's class (road, sidewalk, terrain) where no
     box is; spheres override boxes. `moving_only` keeps only moving boxes."""
-    p = voxel_centers(cfg) @ ego2world[:3, :3].T + ego2world[:3, 3]  # (D, H, W, 3) world
+    p = transform(ego2world, voxel_centers(cfg))  # (D, H, W, 3) world
     moving = np.linalg.norm(scene.box_velocity, axis=1) > 0
     g = cfg.ground_layer
     ids = box_ids(scene, t, p, moving if moving_only else np.ones_like(moving))
@@ -801,6 +818,11 @@ def moving_masks(scene: Scene, kf, cfg: Config):
     pose = ego_pose(scene, kf * cfg.keyframe_dt)
     times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
     filled = [label_grid(scene, t, pose, cfg, moving_only=True) > 0 for t in times]  # T x (D, H, W)
+    return widen_moving(filled, cfg)
+
+
+def widen_moving(filled, cfg: Config):
+    """T x (D, H, W) bool, where moving objects are at each horizon (index 0: now) -> the masks of moving_masks."""
     masks = np.stack([filled[0] | later for later in filled])  # (T, D, H, W): filled now, or at the horizon
     r = MOVING_MARGIN  # a (2r + 1) x (2r + 1) max-pool over y and x widens every mask by r cells (in NumPy: labels
     padded = np.pad(masks, ((0, 0), (0, 0), (r, r), (r, r)))  # are made in forked workers, where torch may hang)
@@ -814,14 +836,21 @@ def vehicle_boxes(scene: Scene, kf, cfg: Config):
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
     pose = ego_pose(scene, kf * cfg.keyframe_dt)
-    world2ego = np.linalg.inv(pose)
-    c = boxes_at(scene, kf * cfg.keyframe_dt) @ world2ego[:3, :3].T + world2ego[:3, 3]
+    world = (boxes_at(scene, kf * cfg.keyframe_dt), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
+    return ego_boxes(pose, *world, scene.box_class == VEHICLE, cfg)
+
+
+def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
+    """World boxes (J, 3) centres, (J, 3) sizes, (J,) yaws, (J, 2) xy velocities -> those where `keep` (J,) whose
+    centre lies in the grid, in the ego frame: (M, 9) as (x, y, z, length, width, height, yaw, vx, vy)."""
+    world2ego = np.linalg.inv(ego2world)
+    c = transform(world2ego, center)
     x0, y0, _, x1, y1, _ = cfg.pc_range
-    keep = (scene.box_class == VEHICLE) & (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)
-    ego_yaw = math.atan2(pose[1, 0], pose[0, 0])
-    yaw = (scene.box_yaw[keep] - ego_yaw + math.pi) % (2 * math.pi) - math.pi
-    vel = scene.box_velocity[keep] @ world2ego[:2, :2].T
-    return np.concatenate([c[keep], 2 * scene.box_half[keep], yaw[:, None], vel], 1)
+    keep = keep & (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)
+    ego_yaw = math.atan2(ego2world[1, 0], ego2world[0, 0])
+    yaw = (yaw[keep] - ego_yaw + math.pi) % (2 * math.pi) - math.pi
+    vel = velocity[keep] @ world2ego[:2, :2].T
+    return np.concatenate([c[keep], size[keep], yaw[:, None], vel], 1)
 
 
 def vehicle_footprints(scene: Scene, kf, cfg: Config):
@@ -831,7 +860,7 @@ def vehicle_footprints(scene: Scene, kf, cfg: Config):
     ids follow each vehicle over time."""
     pose = ego_pose(scene, kf * cfg.keyframe_dt)
     times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
-    cells = voxel_centers(cfg)[cfg.ground_layer + 1] @ pose[:3, :3].T + pose[:3, 3]  # (H, W, 3) world, 0.5 m up
+    cells = transform(pose, voxel_centers(cfg)[cfg.ground_layer + 1])  # (H, W, 3) world, 0.5 m up
     return np.stack([box_ids(scene, t, cells, scene.box_class == VEHICLE) for t in times]).astype(np.int16)
 
 
@@ -923,19 +952,21 @@ def pad_boxes(boxes):
     return np.pad(boxes, ((0, MAX_BOXES - len(boxes)), (0, 0)), constant_values=np.nan)
 
 
-def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0):
-    """The samples of all scenes in `seeds`, concatenated (see scene_samples).
-    workers > 1 renders scenes in parallel processes (same result)."""
+def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0, make=scene_samples):
+    """The samples of all scenes in `seeds`, concatenated (see scene_samples; `make` reads one scene, by seed or,
+    for nuScenes, by name; a scene without samples is {}). workers > 1 makes scenes in parallel processes (same
+    result)."""
     seeds = list(seeds)
     if workers > 1 and len(seeds) > 1:
         import multiprocessing
 
         context = multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork")
         with context.Pool(min(workers, len(seeds))) as pool:
-            parts = pool.starmap(scene_samples, [(cfg, s, labels) for s in seeds])
+            parts = pool.starmap(make, [(cfg, s, labels) for s in seeds])
     else:
-        parts = [scene_samples(cfg, s, labels) for s in seeds]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        parts = [make(cfg, s, labels) for s in seeds]
+    parts = [p for p in parts if p]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
 
 
 def subset(data, fraction):
