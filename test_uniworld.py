@@ -2,10 +2,12 @@
 brute-force loops, formulas written out, and real runs of the command line."""
 
 import dataclasses
+import glob
 import itertools
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 
@@ -1605,3 +1607,260 @@ def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
             line for line in out.splitlines()[3:] if line.startswith(f"| {c['claim']} |") and "seeds of" not in line
         )
         assert uw.verdict_text(c) in row and uw.verdict_text(p) in row
+
+
+# ---- nuScenes: the export read back, and checks that trust neither the writer nor the reader --------------------
+
+NS_CFG = dataclasses.replace(CFG, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1, keyframes_per_scene=2)
+NS_LABELS = ("occupancy", "semantic", "moving", "boxes", "motion", "lidar_depth")  # every label the reader makes
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    """A tiny export (one scene per pool), the Config that reads it, and the reader's cache in a folder of its own."""
+    root = str(tmp_path_factory.mktemp("nuscenes"))
+    uw.export_nuscenes(NS_CFG, root)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(uw, "NUSCENES_CACHE", str(tmp_path_factory.mktemp("cache")))
+        yield root, dataclasses.replace(NS_CFG, nuscenes=root, version=uw.TOY_VERSION)
+
+
+@pytest.fixture(scope="module")
+def toy_and_read(export):
+    """The eval pool with every label, made by the toy and read back from the export."""
+    labels = NS_LABELS
+    return uw.build_dataset(NS_CFG, uw.scene_seeds(NS_CFG, "eval"), labels), uw.dataset(export[1], "eval", labels)
+
+
+def copy_of(export, tmp_path):
+    """A copy of the export to break, and the Config that reads it."""
+    shutil.copytree(export[0], tmp_path / "copy")
+    return tmp_path / "copy", dataclasses.replace(export[1], nuscenes=str(tmp_path / "copy"))
+
+
+def test_nuscenes_export_reads_back_as_the_toys_samples(toy_and_read):
+    toy, read = toy_and_read
+    assert sorted(read) == sorted(toy)
+    for k in toy:
+        assert read[k].shape == toy[k].shape and read[k].dtype == toy[k].dtype, k
+    assert (read["scene"] == toy["scene"]).all()
+    assert (read["keyframe"] == toy["keyframe"] + 1).all()  # the export starts a keyframe before the toy's first
+    assert np.isfinite(toy["boxes"][..., 0]).sum() > 5 and toy["moving"].any()  # something to compare
+    loss = np.abs(read["images"].astype(int) - toy["images"])
+    assert loss.mean() < 2.5 and loss.max() <= 32  # JPEG at quality 95, 4:4:4: 2.2 levels of 255 on average, max 27
+    for k in ("intrinsics", "cam2ego", "past2now"):
+        np.testing.assert_allclose(read[k], toy[k], atol=1e-5, err_msg=k)
+    for k in ("occupancy", "moving", "lidar_depth"):
+        assert (read[k] == toy[k]).mean() >= 0.999, k
+    np.testing.assert_allclose(read["boxes"], toy["boxes"], atol=1e-4)  # m and m/s; the NaN padding too
+    pairs = set(zip(toy["motion"].ravel().tolist(), read["motion"].ravel().tolist()))
+    assert (0, 0) in pairs and len(pairs) == len(dict(pairs)) == len({b: a for a, b in pairs}) > 3  # a renaming
+
+
+def test_nuscenes_semantic_is_the_fused_lidar_by_its_classes(toy_and_read):
+    """The reader's semantic labels come from lidarseg: a voxel takes the largest class id among the fused
+    keyframes' returns. Made here from the toy's own fusion and ray-cast classes instead."""
+    toy, read = toy_and_read
+    for s, seed in enumerate(uw.scene_seeds(NS_CFG, "eval")):
+        scene = uw.make_scene(NS_CFG, seed)
+        for kf in range(NS_CFG.keyframes_per_scene):
+            keyframes_only = dataclasses.replace(NS_CFG, sweeps_between=0)  # lidarseg labels keyframes, not sweeps
+            points, classes = uw.fuse_lidar(scene, kf, keyframes_only, with_labels=True)
+            grid = np.zeros(NS_CFG.grid_shape, np.int8)
+            idx, inside = uw.voxel_index(points, NS_CFG)
+            np.maximum.at(grid, idx, classes[inside].astype(np.int8))
+            got = read["semantic"][s * NS_CFG.keyframes_per_scene + kf]
+            assert (got == grid).mean() >= 0.999 and (grid == uw.VEHICLE).any()
+
+
+def read_recording(cfg, name, function):
+    """The samples of scene `name` read afresh, and the first argument of every call the reader makes to uw's
+    `function` (e.g. the points it hands to depth_targets: the keyframe's own sweep in its ego frame)."""
+    calls = []
+    original = getattr(uw, function)
+
+    def spy(*args, **kwargs):
+        calls.append(args[0])
+        return original(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(uw, function, spy)
+        return uw.nuscenes_samples(cfg, name, NS_LABELS), calls
+
+
+def vehicles_in_ego(scene, kf, cfg=NS_CFG):
+    """The toy's own vehicle centres (J, 3) and velocities (J, 2) at keyframe kf, in its ego frame (NaN for others)."""
+    pose = uw.ego_pose(scene, kf * cfg.keyframe_dt)
+    world2ego = np.linalg.inv(pose)
+    centres = uw.transform(world2ego, uw.boxes_at(scene, kf * cfg.keyframe_dt))
+    centres[scene.box_class != uw.VEHICLE] = np.nan
+    return centres, scene.box_velocity @ world2ego[:2, :2].T
+
+
+def reader_box_of(boxes, centre):
+    """The reader's box (9,) whose centre is that of a toy box, or None."""
+    found = boxes[np.linalg.norm(boxes[:, :3] - centre, axis=1) < 1e-3]
+    return found[0] if len(found) else None
+
+
+def test_lidar_returns_on_a_car_lie_on_its_annotated_box_after_the_readers_transforms(export):
+    """The toy's ray caster says which box each LiDAR return hit. The reader's points of the keyframe's own sweep
+    (sensor frame, calibration, ego pose) must then lie on the surface of the reader's box (from the annotation,
+    global frame, ego pose) of that car, within 2 cm: off every face by less than 2 cm inside, none outside."""
+    _, cfg = export
+    checked = 0
+    for seed in uw.scene_seeds(NS_CFG, "eval"):
+        data, calls = read_recording(cfg, f"scene-{seed}", "depth_targets")
+        scene = uw.make_scene(NS_CFG, seed)
+        for points, boxes, kf in zip(calls, data["boxes"], data["keyframe"] - 1):
+            _, _, hit = uw.lidar_sweep(scene, kf * NS_CFG.keyframe_dt, NS_CFG)  # the box of every return, in order
+            centres, _ = vehicles_in_ego(scene, kf)
+            for j in np.unique(hit[hit >= 0]):
+                box = reader_box_of(boxes, centres[j])
+                if box is None:
+                    continue
+                loc = uw.rotate_yaw(points[hit == j] - box[:3], -box[6])  # in the box's frame
+                off = (np.abs(loc) - box[3:6] / 2).max(1)  # 0 on a face, < 0 inside, > 0 outside
+                assert np.abs(off).max() < 0.02, (seed, kf, j)
+                checked += (hit == j).sum()
+    assert checked > 100
+
+
+def test_a_cars_box_centre_projects_onto_that_cars_pixels(toy_and_read):
+    """Through the reader's intrinsics and cam2ego, each box centre lands on a pixel whose ray, cast in the toy
+    world with the toy's own camera, hits that car first, or something nearer (a car in front)."""
+    _, read = toy_and_read
+    K, cam2ego, _ = uw.camera_rig(NS_CFG)
+    hits = 0
+    for sample in range(len(read["images"])):
+        seed, kf = read["scene"][sample], read["keyframe"][sample] - 1
+        scene = uw.make_scene(NS_CFG, seed)
+        t = kf * NS_CFG.keyframe_dt
+        centres, _ = vehicles_in_ego(scene, kf)
+        for box in read["boxes"][sample][np.isfinite(read["boxes"][sample][:, 0])]:
+            j = np.nanargmin(np.linalg.norm(centres - box[:3], axis=1))
+            for n in range(6):
+                c2e = read["cam2ego"][sample, n].astype(float)
+                p = (box[:3] - c2e[:3, 3]) @ c2e[:3, :3]  # the centre in the camera frame
+                u, v, _ = read["intrinsics"][sample, n] @ p / p[2]
+                if p[2] < 1 or not (0 <= round(u) < NS_CFG.image_size[1] and 0 <= round(v) < NS_CFG.image_size[0]):
+                    continue
+                cam2world = uw.ego_pose(scene, t) @ cam2ego[n]
+                ray = cam2world[:3, :3] @ np.linalg.inv(K[n]) @ [round(u), round(v), 1]  # its camera-z length is 1
+                depth, _, _, _, box_hit = uw.cast_rays(scene, t, cam2world[:3, 3], ray[None])
+                assert box_hit[0] == j or depth[0] < p[2] - 0.5, (seed, kf, j, n)
+                hits += box_hit[0] == j
+    assert hits >= 5
+
+
+def test_box_velocities_are_the_toys_and_point_along_the_heading(toy_and_read):
+    _, read = toy_and_read
+    moving = 0
+    for sample in range(len(read["images"])):
+        scene = uw.make_scene(NS_CFG, read["scene"][sample])
+        centres, velocity = vehicles_in_ego(scene, read["keyframe"][sample] - 1)
+        for box in read["boxes"][sample][np.isfinite(read["boxes"][sample][:, 0])]:
+            j = np.nanargmin(np.linalg.norm(centres - box[:3], axis=1))
+            np.testing.assert_allclose(box[7:9], velocity[j], atol=1e-4)
+            assert abs(box[7] * math.sin(box[6]) - box[8] * math.cos(box[6])) < 1e-4  # along the box's x axis
+            moving += np.hypot(box[7], box[8]) > 0.5
+    assert moving > 2
+
+
+def test_nan_velocities_follow_the_devkits_box_velocity():
+    """nuscenes-devkit's rules, on hand-made annotations at 0, 0.5 and 2.5 s: a centred difference may span 3 s,
+    a one-sided one 1.5 s; a lone annotation has none."""
+    samples = {s: dict(timestamp=t) for s, t in (("a", 0), ("b", 500_000), ("c", 2_500_000))}
+    anns = {
+        "A": dict(sample_token="a", translation=[0, 0, 0], prev="", next="B"),
+        "B": dict(sample_token="b", translation=[1, 0, 0], prev="A", next="C"),
+        "C": dict(sample_token="c", translation=[5, 2, 0], prev="B", next=""),
+        "L": dict(sample_token="b", translation=[1, 0, 0], prev="", next=""),
+    }
+    tables = dict(sample=samples, sample_annotation=anns)
+    velocity = {k: uw.box_velocity(tables.get, anns[k]) for k in anns}
+    np.testing.assert_allclose(velocity["A"], [2, 0, 0])  # 1 m in 0.5 s
+    np.testing.assert_allclose(velocity["B"], [2, 0.8, 0])  # centred: (5, 2) m in 2.5 s
+    assert np.isnan(velocity["C"]).all() and np.isnan(velocity["L"]).all()  # 2 s one-sided; no neighbour
+
+
+def test_quaternions_and_the_pose_chain_worked_by_hand():
+    np.testing.assert_allclose(
+        uw.quaternion_matrix([math.sqrt(0.5), 0, 0, math.sqrt(0.5)]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        uw.quaternion_matrix([0.5, 0.5, 0.5, 0.5]), [[0, 0, 1], [1, 0, 0], [0, 1, 0]], atol=1e-12
+    )  # 120 deg about (1, 1, 1): x -> y -> z
+    np.testing.assert_allclose(uw.quaternion_matrix([2, 0, 0, 0]), np.eye(3))  # normalised first
+    quarter = [math.sqrt(0.5), 0, 0, math.sqrt(0.5)]
+    sensor2ego = uw.pose_matrix(dict(translation=[1, 0, 2], rotation=quarter))
+    ego2world = uw.pose_matrix(dict(translation=[10, 5, 0], rotation=quarter))
+    # (1, 0, 0) in the sensor: turned a quarter to (0, 1, 0), moved to (1, 1, 2) in the ego frame; turned to
+    # (-1, 1, 2) and moved to (9, 6, 2) in the world
+    np.testing.assert_allclose(uw.transform(ego2world @ sensor2ego, np.array([1.0, 0, 0])), [9, 6, 2], atol=1e-12)
+    _, cam2ego, _ = uw.camera_rig(CFG)
+    for R in cam2ego[:, :3, :3]:  # the export's camera quaternions are the rig's rotations
+        yaw = math.atan2(R[1, 2], R[0, 2])
+        np.testing.assert_allclose(uw.quaternion_matrix(uw.yaw_quaternion(yaw, camera=True)), R, atol=1e-12)
+
+
+def test_pretraining_reads_no_label(export, tmp_path):
+    """With the annotations, instances, categories and lidarseg gone, the pretrain pool reads as before; the
+    labelled pool cannot, and the pretrain pool refuses to be asked for a label."""
+    root, cfg = copy_of(export, tmp_path)
+    for table in ("sample_annotation", "instance", "category", "lidarseg"):
+        os.remove(root / uw.TOY_VERSION / f"{table}.json")
+    shutil.rmtree(root / "lidarseg")
+    blind = uw.dataset(cfg, "pretrain", uw.LABEL_FREE[::2])
+    seen = uw.dataset(export[1], "pretrain", uw.LABEL_FREE[::2])
+    assert sorted(blind) == sorted(seen) and all(np.array_equal(blind[k], seen[k]) for k in seen)
+    with pytest.raises(FileNotFoundError, match="sample_annotation.json: no such table"):
+        uw.dataset(cfg, "labelled", ("boxes",))
+    with pytest.raises(ValueError, match="pre-training reads no label"):
+        uw.dataset(export[1], "pretrain", ("occupancy", "boxes"))
+
+
+def test_the_reader_never_writes_the_dataroot_and_caches_whole_files(export, tmp_path):
+    root, cfg = copy_of(export, tmp_path)
+
+    def listing():
+        return {p: os.stat(p).st_mtime_ns for p in glob.glob(f"{root}/**", recursive=True)}
+
+    before = listing()
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(uw, "NUSCENES_CACHE", str(tmp_path / "cache"))
+        first = uw.dataset(cfg, "labelled", NS_LABELS)
+        cached = sorted(os.listdir(tmp_path / "cache"))
+        again = uw.dataset(cfg, "labelled", NS_LABELS)
+    assert listing() == before
+    assert len(cached) == 1 and cached[0].endswith(".npz") and sorted(os.listdir(tmp_path / "cache")) == cached
+    assert all(np.array_equal(first[k], again[k], equal_nan=first[k].dtype.kind == "f") for k in first)
+
+
+@pytest.mark.parametrize(
+    "damage, error, message",
+    [
+        ("rm -r ../copy", FileNotFoundError, r"copy/v1.0-toy: no such folder; --nuscenes names the dataroot"),
+        ("rm -r v1.0-toy", FileNotFoundError, r"copy/v1.0-toy: no such folder"),
+        ("rm v1.0-toy/sample.json", FileNotFoundError, r"v1.0-toy/sample.json: no such table"),
+        ("echo '[{\"token\": ' > v1.0-toy/scene.json", ValueError, r"scene.json is not a nuScenes table"),
+        ("rm samples/CAM_BACK/*", FileNotFoundError, r"samples/CAM_BACK/scene-.*jpg: missing \(row "),
+        ("rm sweeps/LIDAR_TOP/*", FileNotFoundError, r"sweeps/LIDAR_TOP/scene-.*pcd.bin: missing \(row "),
+        ("mv v1.0-toy v2.0; rm v2.0/splits.json", ValueError, r"splits.json: missing, and v2.0 has no official split"),
+    ],
+)
+def test_bad_nuscenes_input_names_the_file_and_the_fix(export, tmp_path, damage, error, message):
+    root, cfg = copy_of(export, tmp_path)
+    subprocess.run(damage, shell=True, cwd=root, check=True)
+    with pytest.raises(error, match=message):
+        uw.dataset(dataclasses.replace(cfg, version="v2.0" if "v2.0" in damage else cfg.version), "eval", NS_LABELS)
+
+
+def test_keyframes_without_history_or_future_are_dropped_and_counted(export, capsys):
+    _, cfg = export
+    longer = uw.dataset(dataclasses.replace(cfg, future_frames=4), "eval", ("occupancy",))
+    assert (
+        len(longer["keyframe"]) == 1 and "eval: 1 scenes; dropped 6 keyframes at their edges" in capsys.readouterr().out
+    )
+    with pytest.raises(ValueError, match="no keyframe of the eval scenes"):
+        uw.dataset(dataclasses.replace(cfg, future_frames=5), "eval", ("occupancy",))

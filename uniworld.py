@@ -17,13 +17,15 @@ Read it top to bottom; it is in the order the data flows:
                        occupancy, paper Sec. 3.1.2); dense semantic labels and
                        boxes for the downstream tasks
     5. Datasets        scenes split by seed: unlabelled / labelled / held out
-    6. Model           image encoder -> LSS lift -> splat -> BEV encoder ->
+    6. nuScenes        the same samples read from a nuScenes dataroot; the
+                       toy world written out as one
+    7. Model           image encoder -> LSS lift -> splat -> BEV encoder ->
                        occupancy decoder (paper Sec. 3.1, 3.1.1) or a task head
-    7. Loss            binary focal loss (paper Eq. 1); the downstream losses
-    8. Training        label-free pre-training, then fine-tuning
-    9. Metrics         IoU per horizon, moving-object IoU, mIoU, nuScenes AP/NDS
-   10. Plots
-   11. Demo, experiments, command line
+    8. Loss            binary focal loss (paper Eq. 1); the downstream losses
+    9. Training        label-free pre-training, then fine-tuning
+   10. Metrics         IoU per horizon, moving-object IoU, mIoU, nuScenes AP/NDS
+   11. Plots
+   12. Demo, experiments, command line
 
 Conventions, used everywhere below:
   * units are metres, seconds and radians; `t` is a time in seconds, `kf` a
@@ -47,6 +49,7 @@ import argparse
 import dataclasses
 import functools
 import glob
+import hashlib
 import itertools
 import json
 import math
@@ -98,7 +101,7 @@ class Config:
     fused_keyframes: int = 3  # keyframes fused into one occupancy label, centred on it; odd (paper's best: 3)
     move_cars: bool = False  # fusion moves each moving car's points with its box to the labelled keyframe (Table 7)
     future_frames: int = 3  # F: future keyframes predicted; a sample has T = 1 + F occupancy volumes
-    keyframes_per_scene: int = 6  # samples taken from one driving sequence
+    keyframes_per_scene: int = 6  # samples taken from one driving sequence of the toy (nuScenes: all of them)
     history_frames: int = 1  # past keyframes the encoder sees besides the current one (BEVDet4D: 1); 0 = one frame
     # Sensors.
     image_size: tuple = (36, 64)  # (height, width) of every camera image, pixels (16:9 as nuScenes)
@@ -126,12 +129,14 @@ class Config:
     weight_decay: float = 1e-4  # AdamW weight decay
     pretrain_steps: int = 450  # optimizer steps of label-free pre-training
     finetune_steps: int = 40  # optimizer steps of every fine-tuning run, scratch and pre-trained alike
-    pretrain_scenes: int = 16  # unlabelled scenes (images + LiDAR) for pre-training
-    labelled_scenes: int = 8  # scenes with 3D labels (semantic voxels, boxes) for fine-tuning
-    eval_scenes: int = 4  # held-out scenes that no training sees
+    pretrain_scenes: int = 16  # unlabelled scenes (images + LiDAR) for pre-training (nuScenes: its split decides)
+    labelled_scenes: int = 8  # scenes with 3D labels (semantic voxels, boxes) for fine-tuning (nuScenes: as above)
+    eval_scenes: int = 4  # held-out scenes that no training sees (nuScenes: as above)
     label_fraction: float = 0.25  # the small share of the labelled scenes, for the demo's low-label rows
     focal_alpha: float = 0.25  # alpha of the focal loss (Eq. 1): the weight of occupied voxels
     focal_gamma: float = 2.0  # gamma of the focal loss (Eq. 1): how much easy voxels are down-weighted
+    nuscenes: str = ""  # a nuScenes dataroot to read instead of the toy world (section 6); "" = the toy world
+    version: str = "v1.0-mini"  # the nuScenes version: the folder of JSON tables in the dataroot
     seed: int = 0  # the one seed: scene seeds, weight initialisation and batch order derive from it
 
     def __post_init__(self):
@@ -1047,7 +1052,440 @@ def to_device(data, idx, device, keys=INPUTS):
     return out
 
 
-# ---- 6. Model ---------------------------------------------------------------
+# ---- 6. nuScenes ------------------------------------------------------------
+# The paper's data, read into the same sample dict that scene_samples makes,
+# so that nothing downstream asks where a sample came from; and the toy world
+# written out in the same format: the reader's test fixture, and a way to open
+# the toy in any nuScenes tool. The format is JSON tables and flat binary files
+# (shared/NUSCENES.md is the facts sheet); nuscenes-devkit pins numpy < 2, so
+# this is plain JSON and NumPy. Every sample_data row j has its own sensor2ego
+# C_j (calibrated_sensor) and ego2world P_j (ego_pose): a point of row j goes
+# to the ego frame of keyframe r, that of its LIDAR_TOP row, by
+# inv(P_r) P_j C_j. On nuScenes the split names the scenes and every keyframe
+# with its history and future is a sample: the toy's scene counts and
+# keyframes_per_scene do not apply.
+
+NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+NUSCENES_VEHICLES = ("vehicle.car", "vehicle.truck", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.trailer")
+NUSCENES_VEHICLES += ("vehicle.construction",)  # the detection challenge's 5 vehicle classes; not the emergency ones
+LIDARSEG_CLASSES = {"flat.driveable_surface": ROAD, "flat.sidewalk": SIDEWALK, "flat.terrain": TERRAIN}
+LIDARSEG_CLASSES.update({"static.manmade": BUILDING, "static.vegetation": VEGETATION})
+LIDARSEG_CLASSES.update(dict.fromkeys(NUSCENES_VEHICLES, VEHICLE))  # lidarseg name -> class; other names: dropped
+LABEL_FREE = ("occupancy", "seen_free", "lidar_depth")  # made from the LiDAR alone: all that pre-training may read
+EGO_BODY = (1.0, 2.7)  # half extents (x right, y forward) of the ego car around LIDAR_TOP, m: its returns are dropped
+MOVING_SPEED = 0.3  # m/s: an annotated vehicle faster than this moves (a guess at the jitter of parked ones)
+MINI_VAL = "0103 0916"  # v1.0-mini's val scenes (nuscenes-devkit utils/splits.py), scene-NNNN; train: the other 8
+VAL_SCENES = (  # v1.0-trainval's 150 val scenes (same source); train: the other 700
+    "0003 0012 0013 0014 0015 0016 0017 0018 0035 0036 0038 0039 0092 0093 0094 0095 0096 0097 0098 0099 0100 "
+    "0101 0102 0103 0104 0105 0106 0107 0108 0109 0110 0221 0268 0269 0270 0271 0272 0273 0274 0275 0276 0277 "
+    "0278 0329 0330 0331 0332 0344 0345 0346 0519 0520 0521 0522 0523 0524 0552 0553 0554 0555 0556 0557 0558 "
+    "0559 0560 0561 0562 0563 0564 0565 0625 0626 0627 0629 0630 0632 0633 0634 0635 0636 0637 0638 0770 0771 "
+    "0775 0777 0778 0780 0781 0782 0783 0784 0794 0795 0796 0797 0798 0799 0800 0802 0904 0905 0906 0907 0908 "
+    "0909 0910 0911 0912 0913 0914 0915 0916 0917 0919 0920 0921 0922 0923 0924 0925 0926 0927 0928 0929 0930 "
+    "0931 0962 0963 0966 0967 0968 0969 0971 0972 1059 1060 1061 1062 1063 1064 1065 1066 1067 1068 1069 1070 "
+    "1071 1072 1073"
+)
+NUSCENES_CACHE = os.path.expanduser("~/.cache/uniworld")  # prepared nuScenes samples (cached_samples)
+
+
+def quaternion_matrix(q):
+    """The rotation (3, 3) of a quaternion q = (w, x, y, z), nuScenes' order, normalised first as pyquaternion
+    does: R = (w^2 - v.v) I + 2 v v^T + 2 w [v]_x, with v = (x, y, z) and [v]_x the cross-product matrix."""
+    w, *v = np.asarray(q, float) / np.linalg.norm(q)
+    return (w * w - np.dot(v, v)) * np.eye(3) + 2 * np.outer(v, v) + 2 * w * np.cross(np.eye(3), v)
+
+
+def pose_matrix(row):
+    """The 4 x 4 transform [R(q) | t] of a calibrated_sensor row (sensor2ego) or an ego_pose row (ego2world)."""
+    pose = np.eye(4)
+    pose[:3, :3] = quaternion_matrix(row["rotation"])
+    pose[:3, 3] = row["translation"]
+    return pose
+
+
+@functools.cache
+def nuscenes_table(root, version, name):
+    """The rows of the table <root>/<version>/<name>.json, by token; read once per process."""
+    path = os.path.join(root, version, f"{name}.json")
+    try:
+        with open(path) as f:
+            return {row["token"]: row for row in json.load(f)}
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such table; a complete nuScenes download (or export) has it") from None
+    except (ValueError, KeyError, TypeError) as e:  # a JSONDecodeError is a ValueError
+        raise ValueError(
+            f"{path} is not a nuScenes table, a JSON list of rows with tokens ({e}): fetch it again"
+        ) from None
+
+
+def nuscenes_split(cfg: Config, pool):
+    """The scene names of a pool ('pretrain', 'labelled', 'eval'): from <version>/splits.json where it exists (the
+    export writes the toy's pools there), else the official split: 'eval' is the val scenes, 'pretrain' and
+    'labelled' are both the train scenes (of v1.0-mini or v1.0-trainval)."""
+    folder = os.path.join(cfg.nuscenes, cfg.version)
+    if not os.path.isdir(folder):
+        fix = f"--nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), --version its tables"
+        raise FileNotFoundError(f"{folder}: no such folder; {fix}")
+    path = os.path.join(folder, "splits.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)[pool]
+    val = {"v1.0-mini": MINI_VAL, "v1.0-trainval": VAL_SCENES}.get(cfg.version)
+    if val is None:
+        layout = '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
+        raise ValueError(f"{path}: missing, and {cfg.version} has no official split here; write one: {layout}")
+    names = sorted(s["name"] for s in nuscenes_table(cfg.nuscenes, cfg.version, "scene").values())
+    return [n for n in names if (n[-4:] in val.split()) == (pool == "eval")]
+
+
+@functools.cache
+def nuscenes_keyframes(root, version):
+    """The keyframe sample_data rows by (sample token, channel): the devkit's sample['data']. The channel is read
+    off the file name, samples/CHANNEL/..., as nuScenes lays its files out."""
+    rows = nuscenes_table(root, version, "sample_data").values()
+    return {(r["sample_token"], r["filename"].split("/")[1]): r for r in rows if r["is_key_frame"]}
+
+
+def box_velocity(table, ann, max_time_diff=1.5):
+    """nuscenes-devkit's box_velocity: an annotation's global velocity (3,), m/s, from the previous to the next
+    annotation of its instance (itself where one is missing). NaN with neither, or when the two are more than
+    max_time_diff s apart (twice that for a centred difference). The time is the µs difference, exactly.
+    `table`: a table's rows by its name."""
+    first, last = (table("sample_annotation")[ann[k]] if ann[k] else ann for k in ("prev", "next"))
+    dt = 1e-6 * (
+        table("sample")[last["sample_token"]]["timestamp"] - table("sample")[first["sample_token"]]["timestamp"]
+    )
+    if first is last or dt > max_time_diff * (1 + bool(ann["prev"] and ann["next"])):
+        return np.full(3, np.nan)
+    return np.subtract(last["translation"], first["translation"]) / dt
+
+
+@functools.cache
+def nuscenes_vehicles(root, version):
+    """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order: {sample token: (instance
+    tokens (M,), boxes (M, 9) as (x, y, z, length, width, height, yaw, vx, vy))}. nuScenes gives sizes as (w, l,
+    h); the velocity is box_velocity's, and 0 where that is NaN (as mmdetection3d sets it)."""
+    table = functools.partial(nuscenes_table, root, version)
+    out = {s: ([], []) for s in table("sample")}
+    for ann in table("sample_annotation").values():
+        if table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"] in NUSCENES_VEHICLES:
+            width, length, height = ann["size"]
+            yaw = math.atan2(*quaternion_matrix(ann["rotation"])[[1, 0], 0])  # atan2(R[1, 0], R[0, 0])
+            velocity = np.nan_to_num(box_velocity(table, ann)[:2])
+            out[ann["sample_token"]][0].append(ann["instance_token"])
+            out[ann["sample_token"]][1].append([*ann["translation"], length, width, height, yaw, *velocity])
+    return {s: (tokens, np.reshape(boxes, (-1, 9))) for s, (tokens, boxes) in out.items()}
+
+
+def nuscenes_samples(cfg: Config, name, labels=LABELS):
+    """Every keyframe of the nuScenes scene `name` that has history_frames keyframes before it, future_frames
+    after it and (fused_keyframes - 1) / 2 more on either side for the fusion, stacked as scene_samples stacks
+    them (the same names, shapes and dtypes; keyframe = the index in the scene, scene = the number in its name):
+      * images: the cameras (in camera_rig's order) of the keyframe and its history, resized to image_size;
+        intrinsics scaled to match; cam2ego = inv(P_r) P_c C_c, each camera through its own ego pose. The model
+        lifts the history frames with the current keyframe's cam2ego too (the toy's rig is fixed);
+      * past2now = inv(P_r) P_past, of the LIDAR_TOP rows' ego poses;
+      * occupancy: at now and each horizon, the LiDAR of fused_keyframes keyframes and every sweep between
+        them, each row through its own C and P into the ego frame of now, less the ego car's own body (EGO_BODY,
+        in the sensor frame, as the devkit's remove_close does); lidar_depth: the keyframe's own sweep;
+      * boxes: the NUSCENES_VEHICLES whose centre lies in the grid, every annotation kept (no filter on LiDAR
+        points or visibility: the toy keeps occluded cars too); moving: the voxel centres inside a vehicle
+        faster than MOVING_SPEED, now or at the horizon (widened as moving_masks does); motion: the vehicles'
+        footprints, ids kept by instance;
+      * semantic: the nuScenes-lidarseg labels of the fused keyframes (sweeps have none), mapped by
+        LIDARSEG_CLASSES: a voxel takes the largest class id among its points (vehicle over the static classes
+        over the ground), so it labels surfaces only, where the toy's geometry labels solids whole."""
+    table = functools.partial(nuscenes_table, cfg.nuscenes, cfg.version)
+    keyframe = nuscenes_keyframes(cfg.nuscenes, cfg.version)
+    samples = [next(s["first_sample_token"] for s in table("scene").values() if s["name"] == name)]
+    while table("sample")[samples[-1]]["next"]:
+        samples.append(table("sample")[samples[-1]]["next"])
+    lidar = [keyframe[s, "LIDAR_TOP"] for s in samples]
+    hgt, wid = cfg.image_size
+    half = cfg.fused_keyframes // 2
+    T = 1 + cfg.future_frames
+    ids = {}  # instance token -> its id in motion, over the scene
+
+    def pose(row, kind):
+        """A sample_data row's sensor2ego (kind 'calibrated_sensor') or ego2world (kind 'ego_pose')."""
+        return pose_matrix(table(kind)[row[f"{kind}_token"]])
+
+    def sensor2world(row):
+        return pose(row, "ego_pose") @ pose(row, "calibrated_sensor")
+
+    def file(row):
+        """The path of a row's file (a sample_data or lidarseg row), which must exist."""
+        path = os.path.join(cfg.nuscenes, row["filename"])
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"{path}: missing (row {row['token']}); the dataroot's files must be complete")
+        return path
+
+    @functools.cache
+    def image(token):
+        """A camera frame's JPEG (3, Hi, Wi) uint8, resized to image_size."""
+        from PIL import Image
+
+        with Image.open(file(table("sample_data")[token])) as im:
+            im.draft("RGB", (wid, hgt))  # a JPEG decodes at 1/2, 1/4 or 1/8 scale where that still covers the size
+            return np.asarray(im.convert("RGB").resize((wid, hgt), Image.BILINEAR)).transpose(2, 0, 1)
+
+    def intrinsics(row):
+        """A camera's K scaled to image_size; pixel centres sit at integers, so u' = s (u + 1/2) - 1/2."""
+        scale = np.diag([wid / row["width"], hgt / row["height"], 1.0])
+        scale[:2, 2] = (scale.diagonal()[:2] - 1) / 2
+        return scale @ table("calibrated_sensor")[row["calibrated_sensor_token"]]["camera_intrinsic"]
+
+    @functools.cache
+    def cloud(token):
+        """A LIDAR_TOP frame's returns (P, 3) in its sensor frame, less the ego's body, and which of the file's
+        points they are (P0,) bool, for lidarseg."""
+        points = np.fromfile(file(table("sample_data")[token]), np.float32).reshape(-1, 5)[:, :3]  # x, y, z
+        keep = (np.abs(points[:, 0]) >= EGO_BODY[0]) | (np.abs(points[:, 1]) >= EGO_BODY[1])
+        return points[keep], keep
+
+    def fused(i, ref, half=half):
+        """The LiDAR of keyframes i - half .. i + half and every sweep between them, in the ego frame of ref."""
+        rows = [lidar[i - half]]
+        while rows[-1]["token"] != lidar[i + half]["token"]:
+            rows.append(table("sample_data")[rows[-1]["next"]])
+        world2ref = np.linalg.inv(ego2world[ref])
+        return np.concatenate([transform(world2ref @ sensor2world(r), cloud(r["token"])[0]) for r in rows])
+
+    def holding(points, s, moving=False):
+        """The motion id (...) int16 of the vehicle of sample s (a moving one if `moving`) that holds each world
+        point of points (..., 3); 0 where none does."""
+        tokens, boxes = nuscenes_vehicles(cfg.nuscenes, cfg.version)[s]
+        keep = (np.hypot(boxes[:, 7], boxes[:, 8]) > MOVING_SPEED) | (not moving)
+        j = boxes_holding(boxes[:, :3], boxes[:, 3:6] / 2, boxes[:, 6], points, keep)
+        return np.array([0] + [ids.setdefault(t, len(ids) + 1) for t in tokens], np.int16)[j]
+
+    def semantic(i):
+        """The class ids (D, H, W) int8 of keyframe i, from lidarseg (see above)."""
+        lut = np.zeros(256, np.int8)  # lidarseg index -> class id
+        for c in table("category").values():
+            lut[c["index"]] = LIDARSEG_CLASSES.get(c["name"], EMPTY)
+        files = {r["sample_data_token"]: r for r in table("lidarseg").values()}
+        grid = np.zeros(cfg.grid_shape, np.int8)
+        for row in lidar[i - half : i + half + 1]:
+            points, keep = cloud(row["token"])
+            idx, inside = voxel_index(transform(np.linalg.inv(ego2world[i]) @ sensor2world(row), points), cfg)
+            np.maximum.at(grid, idx, lut[np.fromfile(file(files[row["token"]]), np.uint8)[keep][inside]])
+        return grid
+
+    def label(name, i, sample):
+        """The label `name` of keyframe i, whose inputs are `sample`."""
+        centres = transform(ego2world[i], voxel_centers(cfg))  # (D, H, W, 3) world
+        if name == "occupancy":
+            return np.stack([voxelize(fused(i + k, i), cfg) for k in range(T)])
+        if name == "lidar_depth":
+            return depth_targets(fused(i, i, 0), sample["intrinsics"], sample["cam2ego"], cfg)
+        if name == "semantic":
+            return semantic(i)
+        if name == "moving":
+            return widen_moving([holding(centres, samples[i + k], moving=True) > 0 for k in range(T)], cfg)
+        if name == "motion":
+            return np.stack([holding(centres[cfg.ground_layer + 1], samples[i + k]) for k in range(T)])
+        if name == "boxes":
+            world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]][1]
+            return pad_boxes(ego_boxes(ego2world[i], world[:, :3], world[:, 3:6], world[:, 6], world[:, 7:], True, cfg))
+        raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
+
+    ego2world = [pose(r, "ego_pose") for r in lidar]
+    out = {}
+    for i in range(max(cfg.history_frames, half), len(samples) - T + 1 - half):
+        cameras = [keyframe[samples[i], c] for c in NUSCENES_CAMERAS]
+        world2now = np.linalg.inv(ego2world[i])
+        history = range(i - cfg.history_frames, i + 1)  # oldest first
+        images = [[image(keyframe[samples[j], c]["token"]) for c in NUSCENES_CAMERAS] for j in history]
+        past2now = np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4)
+        sample = dict(images=np.array(images), past2now=past2now.astype(np.float32))  # (1 + h, N, 3, Hi, Wi)
+        cam2ego = np.array([world2now @ sensor2world(r) for r in cameras], np.float32)
+        sample.update(intrinsics=np.array([intrinsics(r) for r in cameras], np.float32), cam2ego=cam2ego)
+        sample.update(scene=int(name.split("-")[-1]), keyframe=i)
+        sample.update({k: label(k, i, sample) for k in labels})
+        for k, v in sample.items():
+            out.setdefault(k, []).append(v)
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def cached_samples(cfg: Config, name, labels, cache=None):
+    """nuscenes_samples, kept in `cache` (default NUSCENES_CACHE, outside the dataroot, which is never written) as
+    an npz per scene, named by a hash of what changes it: the dataroot and version, the time their sample_data
+    table was written, the scene, the labels and the Config fields of the data. After changing the reader,
+    delete the folder."""
+    tables = os.path.abspath(os.path.join(cfg.nuscenes, cfg.version, "sample_data.json"))
+    key = [tables, os.path.getmtime(tables), name, sorted(labels), [getattr(cfg, k) for k in DATA_FIELDS]]
+    path = os.path.join(cache or NUSCENES_CACHE, hashlib.sha1(json.dumps(key).encode()).hexdigest() + ".npz")
+    if not os.path.exists(path):
+        data = nuscenes_samples(cfg, name, labels)
+        write_atomic(path, lambda p: np.savez(p, **data))
+    with np.load(path) as npz:
+        return {k: npz[k] for k in npz.files}
+
+
+def dataset(cfg: Config, pool, labels=LABELS, workers=0):
+    """The samples of a pool, 'pretrain', 'labelled' or 'eval': the toy's scenes (scene_seeds), or with
+    cfg.nuscenes those of the dataroot's split, read through the cache. The pre-training pool gives only
+    LABEL_FREE arrays, and reads no annotation, instance, category or lidarseg file. Without nuScenes-lidarseg
+    the data have no "semantic". Prints how many keyframes it dropped at the scenes' edges."""
+    if not cfg.nuscenes:
+        return build_dataset(cfg, scene_seeds(cfg, pool), labels, workers)
+    if pool == "pretrain" and not set(labels) <= set(LABEL_FREE):
+        raise ValueError(f"pre-training reads no label: ask the pretrain pool for some of {LABEL_FREE}, not {labels}")
+    if cfg.move_cars:
+        raise ValueError("move_cars moves the toy's cars by their known velocities; the nuScenes reader cannot")
+    names = nuscenes_split(cfg, pool)
+    if not os.path.exists(os.path.join(cfg.nuscenes, cfg.version, "lidarseg.json")):
+        labels = tuple(k for k in labels if k != "semantic")
+    nuscenes_keyframes(cfg.nuscenes, cfg.version)  # the largest table, read once, before worker processes fork
+    data = build_dataset(cfg, names, labels, workers, cached_samples)
+    scenes = nuscenes_table(cfg.nuscenes, cfg.version, "scene").values()
+    dropped = sum(s["nbr_samples"] for s in scenes if s["name"] in names) - len(data.get("keyframe", ()))
+    edges = (
+        f"{cfg.history_frames} past and {cfg.future_frames} future keyframes, and {cfg.fused_keyframes // 2} to fuse"
+    )
+    print(f"  nuScenes {pool}: {len(names)} scenes; dropped {dropped} keyframes at their edges, without {edges}")
+    if not data:
+        raise ValueError(f"no keyframe of the {pool} scenes {names} has {edges}: ask for fewer (--set)")
+    return data
+
+
+# The toy's demo pools, written as nuScenes version TOY_VERSION.
+TOY_VERSION = "v1.0-toy"
+NUSCENES_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log")
+NUSCENES_TABLES += ("scene", "sample", "sample_data", "sample_annotation", "map", "lidarseg")
+START_US = 1_500_000_000_000_000  # the export's time 0, µs (nuScenes' are Unix times)
+
+
+def yaw_quaternion(yaw, camera=False):
+    """The quaternion (w, x, y, z) of a turn by `yaw` about z; with `camera`, of a camera_rig camera facing yaw,
+    q_yaw q_A, where q_A = (1, -1, 1, -1) / 2 turns the ego axes into the camera's (x right, y down, z forward)."""
+    c = math.cos(yaw / 2)
+    s = math.sin(yaw / 2)
+    return [(c + s) / 2, -(c + s) / 2, (c - s) / 2, (s - c) / 2] if camera else [c, 0.0, 0.0, s]
+
+
+def link(rows):
+    """Chain rows in order by their prev and next tokens, '' at the ends, as nuScenes does."""
+    tokens = ["", *(row["token"] for row in rows), ""]
+    for i, row in enumerate(rows):
+        row.update(prev=tokens[i], next=tokens[i + 2])
+
+
+def export_nuscenes(cfg: Config, root):
+    """Write the toy's demo pools (scene_seeds) into root as nuScenes TOY_VERSION: every table NuScenes loads,
+    JPEG images, .pcd.bin LiDAR (float32 x, y, z, intensity 0, ring = beam index) in the LIDAR_TOP frame (turned
+    as nuScenes': x right, y forward) for the keyframes and the sweeps between, lidarseg labels of the keyframes
+    (the toy's class ids; category.json's indices say so), every vehicle annotated at every keyframe, and
+    splits.json with the pools. A scene runs from history_frames (or the fusion's half window) keyframes before
+    keyframe 0 to the fusion's half window after the last future one, so that the reader yields exactly the
+    toy's keyframes 0 .. keyframes_per_scene - 1."""
+    from PIL import Image
+
+    tables = {name: [] for name in NUSCENES_TABLES}
+
+    def add(table, token, **fields):
+        """A new row of the table."""
+        tables[table].append(dict(token=token, **fields))
+        return tables[table][-1]
+
+    def path(filename):
+        """The export's file `filename`, its folder made."""
+        os.makedirs(os.path.dirname(os.path.join(root, filename)), exist_ok=True)
+        return os.path.join(root, filename)
+
+    intrinsics, cam2ego, _ = camera_rig(cfg)
+    for i, channel in enumerate(NUSCENES_CAMERAS):
+        add("sensor", channel, channel=channel, modality="camera")
+        yaw = math.atan2(cam2ego[i, 1, 2], cam2ego[i, 0, 2])  # where its z axis points
+        row = add("calibrated_sensor", channel, sensor_token=channel, camera_intrinsic=intrinsics[i].tolist())
+        row.update(translation=cam2ego[i, :3, 3].tolist(), rotation=yaw_quaternion(yaw, camera=True))
+    add("sensor", "LIDAR_TOP", channel="LIDAR_TOP", modality="lidar")
+    row = add("calibrated_sensor", "LIDAR_TOP", sensor_token="LIDAR_TOP", translation=[0, 0, LIDAR_HEIGHT])
+    row.update(rotation=yaw_quaternion(-math.pi / 2), camera_intrinsic=[])  # x right, y forward
+    lidar2ego = pose_matrix(row)
+    first = {cls: name for name, cls in reversed(LIDARSEG_CLASSES.items())}  # one category per class: its first name
+    for cls, name in first.items():
+        add("category", name, name=name, index=cls, description=name)
+    add("visibility", "4", level="v80-100", description="visible: 80-100 %")
+    splits = {pool: [f"scene-{seed}" for seed in scene_seeds(cfg, pool)] for pool in ("pretrain", "labelled", "eval")}
+    add("map", "toy", log_tokens=sum(splits.values(), []), category="semantic_prior", filename="maps/toy.png")
+    Image.new("L", (1, 1)).save(path("maps/toy.png"))  # NuScenes opens a map mask per map; a log per scene
+    for seed in itertools.chain(*map(functools.partial(scene_seeds, cfg), splits)):
+        export_scene(cfg, seed, add, path, lidar2ego)
+    for name, rows in {**tables, "splits": splits}.items():
+        write_atomic(
+            os.path.join(root, TOY_VERSION, f"{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v))
+        )
+
+
+def export_scene(cfg: Config, seed, add, path, lidar2ego):
+    """The rows and files of the toy scene `seed` (see export_nuscenes): add(table, token, **fields) appends a row
+    to a table and returns it; path(filename) is the export's file, its folder made."""
+    from PIL import Image
+
+    scene = make_scene(cfg, seed)
+    name = f"scene-{seed}"
+    per = cfg.sweeps_between + 1
+    half = cfg.fused_keyframes // 2
+    keyframes = range(-max(cfg.history_frames, half), cfg.keyframes_per_scene + cfg.future_frames + half)
+    chains = {}  # channel -> its sample_data rows in time order
+    counts = {}  # keyframe -> the LiDAR returns on every box
+    samples = []
+
+    def record(channel, kf, t, key, ext):
+        """The sample_data row of a sensor's frame at time t, with its own ego pose; its file's path."""
+        stamp = START_US + round(t * 1e6)
+        token = f"{name}__{channel}__{stamp}"  # as nuScenes names the files
+        pose = ego_pose(scene, t)
+        rotation = yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0]))
+        add("ego_pose", token, translation=pose[:3, 3].tolist(), rotation=rotation, timestamp=stamp)
+        height, width = cfg.image_size if ext == "jpg" else (0, 0)
+        filename = f"{'samples' if key else 'sweeps'}/{channel}/{token}.{ext}"
+        row = add("sample_data", token, sample_token=f"{name}-{kf}", ego_pose_token=token, timestamp=stamp)
+        row.update(calibrated_sensor_token=channel, fileformat=ext[:3], is_key_frame=key, filename=filename)
+        row.update(height=height, width=width)
+        chains.setdefault(channel, []).append(row)
+        return path(filename)
+
+    for kf in keyframes:
+        t = kf * cfg.keyframe_dt
+        samples.append(add("sample", f"{name}-{kf}", timestamp=START_US + round(t * 1e6), scene_token=name))
+        images = np.round(render_frame(scene, kf, cfg, lidar=False)["images"] * 255).astype(np.uint8)  # the toy's
+        for channel, im in zip(NUSCENES_CAMERAS, images):
+            file = record(channel, kf, t, True, "jpg")
+            Image.fromarray(im.transpose(1, 2, 0)).save(file, quality=95, subsampling=0)  # 4:4:4: no chroma blur
+        for sweep in range((kf - 1) * per + 1, kf * per + 1) if kf > keyframes[0] else [kf * per]:
+            t = sweep * cfg.keyframe_dt / per  # as cached_sweep times them; a sweep belongs to the next keyframe
+            file = record("LIDAR_TOP", kf, t, sweep == kf * per, "pcd.bin")
+            ranges, cls, box = lidar_cast(scene, t, cfg)
+            ring = np.indices(ranges.shape)[0][np.isfinite(ranges)]  # (P,) the beam of every return
+            points, cls, box = lidar_returns(ranges, cls, box, cfg)
+            sensor = transform(np.linalg.inv(lidar2ego), points)
+            np.column_stack([sensor, np.zeros(len(sensor)), ring]).astype(np.float32).tofile(file)
+        counts[kf] = np.bincount(box[box >= 0], minlength=len(scene.box_class))  # of the keyframe's own sweep
+        token = chains["LIDAR_TOP"][-1]["token"]
+        seg = add("lidarseg", token, sample_data_token=token, filename=f"lidarseg/{TOY_VERSION}/{token}.bin")
+        cls.astype(np.uint8).tofile(path(seg["filename"]))
+    for rows in [samples, *chains.values()]:
+        link(rows)
+    add("log", name, logfile=name, vehicle="toy", date_captured="", location="toy world")
+    ends = dict(first_sample_token=samples[0]["token"], last_sample_token=samples[-1]["token"])
+    add("scene", name, name=name, log_token=name, nbr_samples=len(samples), description=f"seed {seed}", **ends)
+    for j in np.nonzero(scene.box_class == VEHICLE)[0]:
+        instance = f"{name}-vehicle-{j}"
+        length, width, height = 2 * scene.box_half[j]
+        box = dict(size=[width, length, height], rotation=yaw_quaternion(scene.box_yaw[j]), attribute_tokens=[])
+        box.update(instance_token=instance, visibility_token="4", num_radar_pts=0)
+        anns = [add("sample_annotation", f"{instance}-{kf}", sample_token=f"{name}-{kf}", **box) for kf in keyframes]
+        for kf, ann in zip(keyframes, anns):
+            ann.update(translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(), num_lidar_pts=int(counts[kf][j]))
+        link(anns)
+        ends = dict(first_annotation_token=anns[0]["token"], last_annotation_token=anns[-1]["token"])
+        add("instance", instance, category_token="vehicle.car", nbr_annotations=len(anns), **ends)
+
+
+# ---- 7. Model ---------------------------------------------------------------
 # Paper Sec. 3.1 on top of LSS: a shared CNN turns every camera image into
 # context features and a depth distribution over Dd bins; the lift puts each
 # feature at every depth along its pixel's ray, weighted by the depth
@@ -1358,7 +1796,7 @@ class UniWorld(nn.Module):
         return self.head(bev)
 
 
-# ---- 7. Loss ----------------------------------------------------------------
+# ---- 8. Loss ----------------------------------------------------------------
 
 
 def focal_loss(logits, targets, alpha=0.25, gamma=2.0, weight=None):
@@ -1492,7 +1930,7 @@ def depth_loss(logits, target):
     return F.cross_entropy(logits, target.long(), ignore_index=-1)
 
 
-# ---- 8. Training ------------------------------------------------------------
+# ---- 9. Training ------------------------------------------------------------
 # Pre-training is label-free: images, poses and fused-LiDAR occupancy only.
 # Fine-tuning keeps the pre-trained encoder (image encoder, view transform, BEV
 # encoder: every weight under `encoder.`), drops the occupancy decoder, and
@@ -1642,7 +2080,7 @@ def encoder_state(model):
     return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
 
 
-# ---- 9. Metrics -------------------------------------------------------------
+# ---- 10. Metrics ------------------------------------------------------------
 
 
 @torch.no_grad()
@@ -1903,7 +2341,7 @@ def evaluate(model: UniWorld, data, device, fit_on):
     return dict(motion_metrics(decode_motion(out, centre, vehicle), data["motion"]), thresholds=[centre, vehicle])
 
 
-# ---- 10. Plots --------------------------------------------------------------
+# ---- 11. Plots --------------------------------------------------------------
 # Bird's-eye views are drawn with x (forward) up and y (left) to the left, in
 # metres, so a plot reads like the view from above the car. Every arm keeps
 # one colour in every figure.
@@ -2029,7 +2467,7 @@ def save_figure(fig, path):
     plt.close(fig)
 
 
-# ---- 11. Demo, experiments, command line ------------------------------------
+# ---- 12. Demo, experiments, command line ------------------------------------
 # The demo and every experiment run one loop: per seed, pre-train each arm's
 # encoder (or not), fine-tune it on each task at each label fraction, and keep
 # every held-out number in one table, {(task, label fraction, arm): metrics},
@@ -2150,13 +2588,16 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
     arms, fractions, tasks, _ = EXPERIMENTS[name]
     fractions = fractions or (cfg.label_fraction,)
     start = time.time()
-    lab = build_dataset(cfg, scene_seeds(cfg, "labelled"), ("semantic", "boxes", "motion"), workers) if tasks else {}
-    ev = build_dataset(cfg, scene_seeds(cfg, "eval"), LABELS, workers)
+    lab = dataset(cfg, "labelled", ("semantic", "boxes", "motion"), workers) if tasks else {}
+    ev = dataset(cfg, "eval", LABELS, workers)
+    if "semantic" in tasks and "semantic" not in ev:
+        print("  no semantic fine-tuning: this nuScenes dataroot has no lidarseg (lidarseg.json), its labels' source")
+        tasks = tuple(t for t in tasks if t != "semantic")
     labels = ("occupancy", "seen_free", "lidar_depth")  # every pre-training target (pretraining_labels)
     pools = {}  # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
     for key in {label_config(arm) for arm in arms if ARMS[arm][0]}:
         pool_cfg = dataclasses.replace(cfg, **dict(key))
-        pools[key] = build_dataset(pool_cfg, scene_seeds(cfg, "pretrain"), labels, workers)
+        pools[key] = dataset(pool_cfg, "pretrain", labels, workers)
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
     held = np.repeat(ev["motion"][:, :1], ev["motion"].shape[1], 1)  # the vehicles now, held still
     rows = {("motion", None, STATIC): motion_metrics(held, ev["motion"])}
@@ -2199,7 +2640,8 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
         rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
         runs.append(rows)
     summary = summarize(runs)
-    claims = judge(experiment_claims(name, cfg), runs, cfg)
+    claims = [c for c in experiment_claims(name, cfg) if c[0][:3] in runs[0] and c[1][:3] in runs[0]]  # semantic?
+    claims = judge(claims, runs, cfg)
     print_results(summary, seeds, cfg)
     print_claims(claims)
     folder = out if demo else os.path.join(out, name)
@@ -2409,7 +2851,8 @@ def demo_figures(cfg: Config, rows, ev, models, folder, device):
     losses.update({t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS})
     save_figure(plot_losses(losses), os.path.join(folder, "losses.png"))
     detections = decode_boxes(predict(models["detection"], first, device), cfg)[0]
-    save_figure(plot_detections(ev["semantic"][0], ev["boxes"][0], detections, cfg), os.path.join(folder, "bev.png"))
+    semantic = ev["semantic"][0] if "semantic" in ev else np.zeros(cfg.grid_shape, np.int8)  # nuScenes, no lidarseg
+    save_figure(plot_detections(semantic, ev["boxes"][0], detections, cfg), os.path.join(folder, "bev.png"))
 
 
 def plot_experiment(name, summary, seeds, cfg: Config):
@@ -2471,6 +2914,30 @@ def run_bench(cfg: Config):
     a = torch.randn(1024, 1024)
     matmul = 2 * 1024**3 / 1e6 / median_ms(functools.partial(torch.mm, a, a))
     print(f"a 1024 x 1024 float32 matrix multiply: {matmul:.1f} GFLOP/s")
+    bench_nuscenes(cfg)
+
+
+def bench_nuscenes(cfg: Config):
+    """The labels of one keyframe at nuScenes' LiDAR density (32 beams x 1084 firings a sweep, 10 sweeps a
+    keyframe interval), read from an export of one toy scene per pool into a temporary folder: the median of
+    repeats, an estimate for v1.0-mini's 404 keyframes, and the same scene re-read from the cache."""
+    import tempfile
+
+    dense = dict(lidar_azimuths=1084, sweeps_between=9, keyframes_per_scene=1)
+    dense = dataclasses.replace(cfg, **dense, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1)
+    with tempfile.TemporaryDirectory() as root:
+        export_nuscenes(dense, root)
+        dense = dataclasses.replace(dense, nuscenes=root, version=TOY_VERSION)
+        name = nuscenes_split(dense, "eval")[0]
+        ms = median_ms(functools.partial(nuscenes_samples, dense, name))
+        points = np.mean([os.path.getsize(f) / 20 for f in glob.glob(f"{root}/*/LIDAR_TOP/*.bin")])
+        cached = functools.partial(cached_samples, dense, name, LABELS, os.path.join(root, "cache"))
+        cached()
+        cached_ms = median_ms(cached)
+    what = f"{points:.0f} returns a sweep, {dense.fused_keyframes} keyframes x {dense.sweeps_between + 1} sweeps fused"
+    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms")
+    print(f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every")
+    print(f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe")
 
 
 def main(argv=None):
@@ -2481,6 +2948,9 @@ def main(argv=None):
     add("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
     add("--bench", action="store_true", help="time rendering and the training step, against the machine's limit")
     add("--table", nargs="+", metavar="DIR", help="print the README's tables from DIR/*/results.json, pooled")
+    add("--nuscenes", metavar="DIR", default="", help="run on the nuScenes dataroot DIR instead of the toy world")
+    add("--version", default="v1.0-mini", help="the nuScenes version, a folder of tables in DIR (default v1.0-mini)")
+    add("--export-nuscenes", metavar="DIR", help=f"write the toy's demo pools into DIR as nuScenes {TOY_VERSION}")
     add("--seed", type=int, default=0, help="the one seed of scenes, weights and batches (default 0)")
     add("--seeds", type=int, help="seeds of an experiment: seed, seed + 1, ... (default: 3 to 5, see EXPERIMENTS)")
     add("--device", default="cpu", help="torch device: cpu (default) or cuda")
@@ -2489,7 +2959,8 @@ def main(argv=None):
     add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
-    cfg = dataclasses.replace(Config(seed=args.seed), **(QUICK if args.quick else {}))
+    cfg = Config(seed=args.seed, nuscenes=args.nuscenes, version=args.version)
+    cfg = dataclasses.replace(cfg, **(QUICK if args.quick else {}))
     for item in args.set:
         name, _, text = item.partition("=")
         if name not in FIELDS:
@@ -2518,6 +2989,9 @@ def main(argv=None):
         print(f"wrote {os.path.join(args.make_data, 'scenes.npz')}")
     elif args.bench:
         run_bench(cfg)
+    elif args.export_nuscenes:
+        export_nuscenes(cfg, args.export_nuscenes)
+        print(f"wrote the toy's demo pools into {args.export_nuscenes} as nuScenes {TOY_VERSION}")
     elif args.table:
         results_table(args.table)
     else:
