@@ -2,6 +2,7 @@
 brute-force loops, formulas written out, and real runs of the command line."""
 
 import dataclasses
+import functools
 import glob
 import itertools
 import json
@@ -1612,7 +1613,7 @@ def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
 # ---- nuScenes: the export read back, and checks that trust neither the writer nor the reader --------------------
 
 NS_CFG = dataclasses.replace(CFG, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1, keyframes_per_scene=2)
-NS_LABELS = ("occupancy", "semantic", "moving", "boxes", "motion", "lidar_depth")  # every label the reader makes
+NS_LABELS = uw.LABELS + ("lidar_depth",)  # every label the reader makes
 
 
 @pytest.fixture(scope="module")
@@ -1650,7 +1651,7 @@ def test_nuscenes_export_reads_back_as_the_toys_samples(toy_and_read):
     assert loss.mean() < 2.5 and loss.max() <= 32  # JPEG at quality 95, 4:4:4: 2.2 levels of 255 on average, max 27
     for k in ("intrinsics", "cam2ego", "past2now"):
         np.testing.assert_allclose(read[k], toy[k], atol=1e-5, err_msg=k)
-    for k in ("occupancy", "moving", "lidar_depth"):
+    for k in ("occupancy", "seen_free", "moving", "lidar_depth"):
         assert (read[k] == toy[k]).mean() >= 0.999, k
     np.testing.assert_allclose(read["boxes"], toy["boxes"], atol=1e-4)  # m and m/s; the NaN padding too
     pairs = set(zip(toy["motion"].ravel().tolist(), read["motion"].ravel().tolist()))
@@ -1864,3 +1865,20 @@ def test_keyframes_without_history_or_future_are_dropped_and_counted(export, cap
     )
     with pytest.raises(ValueError, match="no keyframe of the eval scenes"):
         uw.dataset(dataclasses.replace(cfg, future_frames=5), "eval", ("occupancy",))
+
+
+def test_the_demo_runs_on_an_export_and_skips_semantics_without_lidarseg(tmp_path):
+    env = dict(os.environ, HOME=str(tmp_path))  # the reader's cache goes under HOME
+    run = functools.partial(subprocess.run, cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env)
+    script = os.path.join(HERE, "uniworld.py")
+    out = run([sys.executable, script, "--export-nuscenes", "ns", "--quick"])
+    assert out.returncode == 0, out.stderr
+    os.remove(tmp_path / "ns" / uw.TOY_VERSION / "lidarseg.json")
+    out = run(
+        [sys.executable, script, "--demo", "--quick", "--nuscenes", "ns", "--version", uw.TOY_VERSION, "--out", "o"]
+    )
+    assert out.returncode == 0, out.stderr
+    assert "no semantic fine-tuning: this nuScenes dataroot has no lidarseg" in out.stdout
+    res = json.load(open(tmp_path / "o" / "results.json"))
+    assert {r["task"] for r in res["runs"][0]} == {"occupancy", "detection", "motion"}
+    assert res["config"]["nuscenes"] == "ns" and os.listdir(tmp_path / ".cache" / "uniworld")

@@ -727,21 +727,34 @@ def seen_free(scene: Scene, kf, cfg: Config, cache=None):
     cache = {} if cache is None else cache
     pose_kf = ego_pose(scene, kf * cfg.keyframe_dt)
     centres = transform(pose_kf, voxel_centers(cfg))  # (D, H, W, 3) world
-    top, bottom = cfg.lidar_elevation
-    n = cfg.lidar_azimuths
     out = []
     for k in range(1 + cfg.future_frames):
         ranges = cached_sweep(scene, (kf + k) * (cfg.sweeps_between + 1), cfg, cache)[3]
         pose = ego_pose(scene, (kf + k) * cfg.keyframe_dt)
         c = (centres - pose[:3, 3]) @ pose[:3, :3] - [0, 0, LIDAR_HEIGHT]  # (D, H, W, 3) from the LiDAR at kf + k
-        r = np.linalg.norm(c, axis=-1)
-        elevation = np.degrees(np.arcsin(c[..., 2] / r))
-        beam = np.round((top - elevation) / (top - bottom) * (cfg.lidar_beams - 1)).astype(int)
-        azimuth = np.floor(np.arctan2(c[..., 1], c[..., 0]) % (2 * math.pi) / (2 * math.pi / n)).astype(int) % n
-        looked = (beam >= 0) & (beam < cfg.lidar_beams)
-        reach = ranges[np.clip(beam, 0, cfg.lidar_beams - 1), azimuth]  # beam a fires at (a + 1/2) steps
-        out.append(looked & (reach > r + FREE_MARGIN))
+        out.append(seen_through(ranges, c, cfg))
     return np.stack(out)
+
+
+def lidar_bins(c, cfg: Config):
+    """The beam and the firing (azimuth) of lidar_dirs that point nearest along each direction c (..., 3) from
+    the LiDAR (ego axes), and the length of c: three (...) arrays. Firing a points at (a + 1/2) steps."""
+    top, bottom = cfg.lidar_elevation
+    n = cfg.lidar_azimuths
+    r = np.linalg.norm(c, axis=-1)
+    elevation = np.degrees(np.arcsin(c[..., 2] / r))
+    beam = np.round((top - elevation) / (top - bottom) * (cfg.lidar_beams - 1)).astype(int)
+    azimuth = np.floor(np.arctan2(c[..., 1], c[..., 0]) % (2 * math.pi) / (2 * math.pi / n)).astype(int) % n
+    return beam, azimuth, r
+
+
+def seen_through(ranges, c, cfg: Config):
+    """seen_free's test of one sweep, its range image `ranges` (beams, azimuths) (inf: nothing came back), at the
+    voxels c (D, H, W, 3) from the LiDAR: the beam nearest reaches FREE_MARGIN or more beyond the voxel."""
+    beam, azimuth, r = lidar_bins(c, cfg)
+    looked = (beam >= 0) & (beam < cfg.lidar_beams)
+    reach = ranges[np.clip(beam, 0, cfg.lidar_beams - 1), azimuth]
+    return looked & (reach > r + FREE_MARGIN)
 
 
 def dynamic_voxels(occupancy, free, cfg: Config):
@@ -1259,6 +1272,19 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         j = boxes_holding(boxes[:, :3], boxes[:, 3:6] / 2, boxes[:, 6], points, keep)
         return np.array([0] + [ids.setdefault(t, len(ids) + 1) for t in tokens], np.int16)[j]
 
+    def seen(i, ref):
+        """seen_free of keyframe i's own sweep, in the ego frame of ref: seen_through on the range image rebuilt
+        from its returns, each in the beam and firing nearest its direction (lidar_bins, with the Config's
+        lidar_beams, lidar_elevation and lidar_azimuths); inf, seen through, where none came back. In the toy
+        that is the sky or beyond lidar_range; on nuScenes also glass or dark paint that returned nothing."""
+        sensor2ego = pose(lidar[i], "calibrated_sensor")
+        beam, azimuth, r = lidar_bins(cloud(lidar[i]["token"])[0] @ sensor2ego[:3, :3].T, cfg)  # ego axes
+        ranges = np.full((cfg.lidar_beams, cfg.lidar_azimuths), np.inf)
+        looked = (beam >= 0) & (beam < cfg.lidar_beams)
+        np.minimum.at(ranges, (beam[looked], azimuth[looked]), r[looked])
+        centres = transform(np.linalg.inv(ego2world[i]) @ ego2world[ref], voxel_centers(cfg))  # (D, H, W, 3)
+        return seen_through(ranges, centres - sensor2ego[:3, 3], cfg)
+
     def semantic(i):
         """The class ids (D, H, W) int8 of keyframe i, from lidarseg (see above)."""
         lut = np.zeros(256, np.int8)  # lidarseg index -> class id
@@ -1277,6 +1303,8 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         centres = transform(ego2world[i], voxel_centers(cfg))  # (D, H, W, 3) world
         if name == "occupancy":
             return np.stack([voxelize(fused(i + k, i), cfg) for k in range(T)])
+        if name == "seen_free":
+            return np.stack([seen(i + k, i) for k in range(T)])
         if name == "lidar_depth":
             return depth_targets(fused(i, i, 0), sample["intrinsics"], sample["cam2ego"], cfg)
         if name == "semantic":
