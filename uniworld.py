@@ -1078,12 +1078,12 @@ def to_device(data, idx, device, keys=INPUTS):
 # with its history and future is a sample: the toy's scene counts and
 # keyframes_per_scene do not apply.
 
-NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-NUSCENES_VEHICLES = ("vehicle.car", "vehicle.truck", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.trailer")
-NUSCENES_VEHICLES += ("vehicle.construction",)  # the detection challenge's 5 vehicle classes; not the emergency ones
+NUSCENES_CAMERAS = "CAM_FRONT CAM_FRONT_RIGHT CAM_FRONT_LEFT CAM_BACK CAM_BACK_LEFT CAM_BACK_RIGHT".split()  # the rig's
+# the detection challenge's 5 vehicle classes (bus: two categories); not the emergency vehicles
+NUSCENES_VEHICLES = "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction"
 LIDARSEG_CLASSES = {"flat.driveable_surface": ROAD, "flat.sidewalk": SIDEWALK, "flat.terrain": TERRAIN}
 LIDARSEG_CLASSES.update({"static.manmade": BUILDING, "static.vegetation": VEGETATION})
-LIDARSEG_CLASSES.update(dict.fromkeys(NUSCENES_VEHICLES, VEHICLE))  # lidarseg name -> class; other names: dropped
+LIDARSEG_CLASSES.update(dict.fromkeys(NUSCENES_VEHICLES.split(), VEHICLE))  # lidarseg name -> class; others: dropped
 LABEL_FREE = ("occupancy", "seen_free", "lidar_depth")  # made from the LiDAR alone: all that pre-training may read
 EGO_BODY = (1.0, 2.7)  # half extents (x right, y forward) of the ego car around LIDAR_TOP, m: its returns are dropped
 MOVING_SPEED = 0.3  # m/s: an annotated vehicle faster than this moves (a guess at the jitter of parked ones)
@@ -1141,8 +1141,7 @@ def nuscenes_split(cfg: Config, pool):
         raise FileNotFoundError(f"{folder}: no such folder; {fix}")
     path = os.path.join(folder, "splits.json")
     if os.path.exists(path):
-        with open(path) as f:
-            return json.load(f)[pool]
+        return json.load(open(path))[pool]
     val = {"v1.0-mini": MINI_VAL, "v1.0-trainval": VAL_SCENES}.get(cfg.version)
     if val is None:
         layout = '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
@@ -1181,7 +1180,10 @@ def nuscenes_vehicles(root, version):
     table = functools.partial(nuscenes_table, root, version)
     out = {s: ([], []) for s in table("sample")}
     for ann in table("sample_annotation").values():
-        if table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"] in NUSCENES_VEHICLES:
+        if (
+            table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
+            in NUSCENES_VEHICLES.split()
+        ):
             width, length, height = ann["size"]
             yaw = math.atan2(*quaternion_matrix(ann["rotation"])[[1, 0], 0])  # atan2(R[1, 0], R[0, 0])
             velocity = np.nan_to_num(box_velocity(table, ann)[:2])
@@ -1380,8 +1382,8 @@ def dataset(cfg: Config, pool, labels=LABELS, workers=0):
 
 # The toy's demo pools, written as nuScenes version TOY_VERSION.
 TOY_VERSION = "v1.0-toy"
-NUSCENES_TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log")
-NUSCENES_TABLES += ("scene", "sample", "sample_data", "sample_annotation", "map", "lidarseg")
+NUSCENES_TABLES = """category attribute visibility instance sensor calibrated_sensor ego_pose log scene sample
+sample_data sample_annotation map lidarseg""".split()  # those NuScenes loads, and lidarseg
 START_US = 1_500_000_000_000_000  # the export's time 0, µs (nuScenes' are Unix times)
 
 
@@ -1436,7 +1438,7 @@ def export_nuscenes(cfg: Config, root):
     for cls, name in first.items():
         add("category", name, name=name, index=cls, description=name)
     add("visibility", "4", level="v80-100", description="visible: 80-100 %")
-    splits = {pool: [f"scene-{seed}" for seed in scene_seeds(cfg, pool)] for pool in ("pretrain", "labelled", "eval")}
+    splits = {pool: [f"scene-{seed}" for seed in scene_seeds(cfg, pool)] for pool in "pretrain labelled eval".split()}
     add("map", "toy", log_tokens=sum(splits.values(), []), category="semantic_prior", filename="maps/toy.png")
     Image.new("L", (1, 1)).save(path("maps/toy.png"))  # NuScenes opens a map mask per map; a log per scene
     for seed in itertools.chain(*map(functools.partial(scene_seeds, cfg), splits)):
