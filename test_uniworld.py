@@ -1654,8 +1654,10 @@ def test_nuscenes_export_reads_back_as_the_toys_samples(toy_and_read):
     for k in ("occupancy", "seen_free", "moving", "lidar_depth"):
         assert (read[k] == toy[k]).mean() >= 0.999, k
     np.testing.assert_allclose(read["boxes"], toy["boxes"], atol=1e-4)  # m and m/s; the NaN padding too
-    pairs = set(zip(toy["motion"].ravel().tolist(), read["motion"].ravel().tolist()))
-    assert (0, 0) in pairs and len(pairs) == len(dict(pairs)) == len({b: a for a, b in pairs}) > 3  # a renaming
+    for scene in np.unique(toy["scene"]):  # ids are kept within a scene: the same ids up to a renaming there
+        ours = toy["scene"] == scene
+        pairs = set(zip(toy["motion"][ours].ravel().tolist(), read["motion"][ours].ravel().tolist()))
+        assert (0, 0) in pairs and len(pairs) == len(dict(pairs)) == len({b: a for a, b in pairs}) > 3
 
 
 def test_nuscenes_semantic_is_the_fused_lidar_by_its_classes(toy_and_read):
@@ -1833,8 +1835,10 @@ def test_the_reader_never_writes_the_dataroot_and_caches_whole_files(export, tmp
         first = uw.dataset(cfg, "labelled", NS_LABELS)
         cached = sorted(os.listdir(tmp_path / "cache"))
         again = uw.dataset(cfg, "labelled", NS_LABELS)
+        assert sorted(os.listdir(tmp_path / "cache")) == cached  # read, not written again
+        uw.dataset(dataclasses.replace(cfg, depth_bins=(1.0, 21.0, 2.0)), "labelled", NS_LABELS)  # other lidar_depth
     assert listing() == before
-    assert len(cached) == 1 and cached[0].endswith(".npz") and sorted(os.listdir(tmp_path / "cache")) == cached
+    assert len(cached) == 1 and cached[0].endswith(".npz") and len(os.listdir(tmp_path / "cache")) == 2
     assert all(np.array_equal(first[k], again[k], equal_nan=first[k].dtype.kind == "f") for k in first)
 
 

@@ -1344,7 +1344,8 @@ def cached_samples(cfg: Config, name, labels, cache=None):
     table was written, the scene, the labels and the Config fields of the data. After changing the reader,
     delete the folder."""
     tables = os.path.abspath(os.path.join(cfg.nuscenes, cfg.version, "sample_data.json"))
-    key = [tables, os.path.getmtime(tables), name, sorted(labels), [getattr(cfg, k) for k in DATA_FIELDS]]
+    fields = [getattr(cfg, k) for k in DATA_FIELDS + ("depth_bins",)]  # depth_bins: lidar_depth's
+    key = [tables, os.path.getmtime(tables), name, sorted(labels), fields]
     path = os.path.join(cache or NUSCENES_CACHE, hashlib.sha1(json.dumps(key).encode()).hexdigest() + ".npz")
     if not os.path.exists(path):
         data = nuscenes_samples(cfg, name, labels)
@@ -1513,6 +1514,28 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         link(anns)
         ends = dict(first_annotation_token=anns[0]["token"], last_annotation_token=anns[-1]["token"])
         add("instance", instance, category_token="vehicle.car", nbr_annotations=len(anns), **ends)
+
+
+def bench_nuscenes(cfg: Config):
+    """The labels of one keyframe at nuScenes' LiDAR density (32 beams x 1084 firings a sweep, 10 sweeps a
+    keyframe interval), read from an export of one toy scene per pool into a temporary folder: the median of 5
+    reads, an estimate for v1.0-mini's 404 keyframes, and the same scene re-read from the cache (run_bench)."""
+    import tempfile
+
+    dense = dict(lidar_azimuths=1084, sweeps_between=9, keyframes_per_scene=1)
+    dense = dataclasses.replace(cfg, **dense, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1)
+    with tempfile.TemporaryDirectory() as root:
+        export_nuscenes(dense, root)
+        dense = dataclasses.replace(dense, nuscenes=root, version=TOY_VERSION)
+        name = nuscenes_split(dense, "eval")[0]
+        ms = 1000 * np.median(timeit.repeat(functools.partial(nuscenes_samples, dense, name), number=1, repeat=5))
+        points = np.mean([os.path.getsize(f) / 20 for f in glob.glob(f"{root}/*/LIDAR_TOP/*.bin")])
+        cached = functools.partial(cached_samples, dense, name, LABELS, os.path.join(root, "cache"))
+        cached_ms = 1000 * np.median(timeit.repeat(cached, number=1, repeat=5)[1:])  # the first one writes it
+    what = f"{points:.0f} returns a sweep, {dense.fused_keyframes} keyframes x {dense.sweeps_between + 1} sweeps fused"
+    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms")
+    print(f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every")
+    print(f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe")
 
 
 # ---- 7. Model ---------------------------------------------------------------
@@ -2945,29 +2968,6 @@ def run_bench(cfg: Config):
     matmul = 2 * 1024**3 / 1e6 / median_ms(functools.partial(torch.mm, a, a))
     print(f"a 1024 x 1024 float32 matrix multiply: {matmul:.1f} GFLOP/s")
     bench_nuscenes(cfg)
-
-
-def bench_nuscenes(cfg: Config):
-    """The labels of one keyframe at nuScenes' LiDAR density (32 beams x 1084 firings a sweep, 10 sweeps a
-    keyframe interval), read from an export of one toy scene per pool into a temporary folder: the median of
-    repeats, an estimate for v1.0-mini's 404 keyframes, and the same scene re-read from the cache."""
-    import tempfile
-
-    dense = dict(lidar_azimuths=1084, sweeps_between=9, keyframes_per_scene=1)
-    dense = dataclasses.replace(cfg, **dense, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1)
-    with tempfile.TemporaryDirectory() as root:
-        export_nuscenes(dense, root)
-        dense = dataclasses.replace(dense, nuscenes=root, version=TOY_VERSION)
-        name = nuscenes_split(dense, "eval")[0]
-        ms = median_ms(functools.partial(nuscenes_samples, dense, name))
-        points = np.mean([os.path.getsize(f) / 20 for f in glob.glob(f"{root}/*/LIDAR_TOP/*.bin")])
-        cached = functools.partial(cached_samples, dense, name, LABELS, os.path.join(root, "cache"))
-        cached()
-        cached_ms = median_ms(cached)
-    what = f"{points:.0f} returns a sweep, {dense.fused_keyframes} keyframes x {dense.sweeps_between + 1} sweeps fused"
-    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms")
-    print(f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every")
-    print(f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe")
 
 
 def main(argv=None):
