@@ -1528,12 +1528,14 @@ def bench_nuscenes(cfg: Config):
         export_nuscenes(dense, root)
         dense = dataclasses.replace(dense, nuscenes=root, version=TOY_VERSION)
         name = nuscenes_split(dense, "eval")[0]
+        cpu = time.process_time()
         ms = 1000 * np.median(timeit.repeat(functools.partial(nuscenes_samples, dense, name), number=1, repeat=5))
+        cpu = 200 * (time.process_time() - cpu)  # ms per read, on all threads: what a busy machine does not inflate
         points = np.mean([os.path.getsize(f) / 20 for f in glob.glob(f"{root}/*/LIDAR_TOP/*.bin")])
         cached = functools.partial(cached_samples, dense, name, LABELS, os.path.join(root, "cache"))
         cached_ms = 1000 * np.median(timeit.repeat(cached, number=1, repeat=5)[1:])  # the first one writes it
     what = f"{points:.0f} returns a sweep, {dense.fused_keyframes} keyframes x {dense.sweeps_between + 1} sweeps fused"
-    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms")
+    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms ({cpu:.0f} ms of CPU)")
     print(f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every")
     print(f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe")
 
