@@ -1028,7 +1028,7 @@ LIDARSEG_CLASSES.update({"static.manmade": BUILDING, "static.vegetation": VEGETA
 LIDARSEG_CLASSES.update(dict.fromkeys(NUSCENES_VEHICLES.split(), VEHICLE))  # lidarseg name -> class; others: dropped
 LABEL_FREE = ("occupancy", "lidar_depth")  # made from the LiDAR alone: all that pre-training may read
 EGO_BODY = (1.0, 2.7)  # half extents (x right, y forward) of the ego car around LIDAR_TOP, m: its returns are dropped
-MOVING_SPEED = 0.3  # m/s: an annotated vehicle faster than this moves (a guess at the jitter of parked ones)
+MOVING_SPEED = 0.3  # m/s: a vehicle faster moves (a guess at parked ones' jitter on nuScenes; toy cars: >= 0.5 or 0)
 MINI_VAL = "0103 0916"  # v1.0-mini's val scenes (nuscenes-devkit utils/splits.py), scene-NNNN; train: the other 8
 VAL_SCENES = (  # v1.0-trainval's 150 val scenes (same source); train: the other 700
     "0003 0012 0013 0014 0015 0016 0017 0018 0035 0036 0038 0039 0092 0093 0094 0095 0096 0097 0098 0099 0100 "
@@ -2217,7 +2217,6 @@ STATIC = "static world (true present)"  # a reference: the true present copied t
 ORACLE = "oracle (true present moved)"  # the true present with each vehicle moved on at its true velocity
 FULL = "all occupied"
 HELD = ", held still"  # a model's own present copied to every horizon, e.g. "4D pre-training, held still"
-MOVING_SPEED = 0.5  # m/s: a vehicle slower than this stands still, for the oracle and the motion slope
 FOLLOW_SPEED = MAX_SPEED  # m/s: how far along its path per second the motion slope looks for a car's mass
 
 
@@ -2240,8 +2239,8 @@ def shift_cells(grid, dx, dy):
 
 
 def moving_boxes(boxes):
-    """The rows of a sample's boxes (MAX_BOXES, 9), NaN-padded, that move at MOVING_SPEED or more."""
-    return boxes[np.hypot(boxes[:, 7], boxes[:, 8]) >= MOVING_SPEED]  # NaN rows compare False
+    """The rows of a sample's boxes (MAX_BOXES, 9), NaN-padded, that move faster than MOVING_SPEED."""
+    return boxes[np.hypot(boxes[:, 7], boxes[:, 8]) > MOVING_SPEED]  # NaN rows compare False
 
 
 def moved_present(data, cfg: Config):
