@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -1803,3 +1804,83 @@ def test_the_demo_runs_on_an_export_and_skips_semantics_without_lidarseg(tmp_pat
     res = json.load(open(tmp_path / "o" / "results.json"))
     assert {r["task"] for r in res["runs"][0]} == {"occupancy", "detection", "motion"}
     assert res["config"]["nuscenes"] == "ns" and os.listdir(tmp_path / ".cache" / "uniworld")
+
+
+# ---- past one machine: torchrun's data parallelism, on two CPU processes -----------------------------------------
+
+DDP_CFG = dataclasses.replace(CFG, depth_weight=0.0)  # the focal loss alone: the reference below writes it out
+DDP_STEPS = 3
+
+
+def ddp_data():
+    """Eight samples of data_tiny with the inputs and the occupancy: what pre-training on DDP_CFG reads."""
+    tiny = uw.load_data_tiny()
+    return {k: tiny[k][:8] for k in uw.INPUTS + ("occupancy",)}
+
+
+def free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ddp_rank(rank, world, port, folder, fault):
+    """One rank of a process group, set up as torchrun sets up its workers, that pre-trains DDP_STEPS steps and
+    saves its weights. fault "raise": rank 1 raises at once; "hang": rank 1 sleeps past the group's timeout."""
+    env = dict(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
+    os.environ.update(env, LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    uw.join_process_group("cpu", timeout=10)
+    if rank == 1 and fault == "raise":
+        raise ValueError("rank 1 fails on purpose")
+    if rank == 1 and fault == "hang":
+        time.sleep(60)
+    model, _ = uw.pretrain(DDP_CFG, ddp_data(), steps=DDP_STEPS, log_every=0)
+    torch.save(dict(model.named_parameters()), os.path.join(folder, f"rank{rank}.pt"))
+
+
+def test_two_processes_train_the_weights_of_one_that_averages_their_shards_gradients(tmp_path):
+    torch.multiprocessing.spawn(ddp_rank, args=(2, free_port(), str(tmp_path), None), nprocs=2)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
+    assert all(torch.equal(ranks[0][k], ranks[1][k]) for k in ranks[0])  # the two ranks hold the same weights
+    # the reference, DDP's contract: one process computes each rank's shard loss on its own (its own BatchNorm
+    # statistics) and averages their gradients; with one thread, as each rank ran
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cfg = DDP_CFG
+        data = ddp_data()
+        torch.manual_seed(cfg.seed)
+        model = uw.UniWorld(cfg).train()
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=DDP_STEPS, pct_start=0.15)
+        gen = np.random.default_rng(cfg.seed)
+        B = cfg.batch_size
+        order = np.concatenate([gen.permutation(8) for _ in range(DDP_STEPS * B * 2 // 8 + 1)])
+        for step in range(DDP_STEPS):
+            grads = []
+            for rank in range(2):  # rank r takes samples (2 step + r) B .. (2 step + r + 1) B of the order
+                idx = np.sort(order[(2 * step + rank) * B : (2 * step + rank + 1) * B])
+                batch = uw.to_device(data, idx, "cpu", uw.INPUTS + ("occupancy",))
+                model.zero_grad()
+                uw.focal_loss(model(batch), batch["occupancy"]).backward()  # Eq. 1 with alpha 0.25, gamma 2
+                grads.append([p.grad.clone() for p in model.parameters()])
+            for p, g0, g1 in zip(model.parameters(), *grads):
+                p.grad = (g0 + g1) / 2
+            opt.step()
+            sched.step()
+    finally:
+        torch.set_num_threads(threads)
+    for name, p in model.named_parameters():
+        torch.testing.assert_close(ranks[0][name], p.detach(), rtol=0, atol=1e-6)  # seen here: equal to the bit
+
+
+@pytest.mark.parametrize("fault", ["raise", "hang"])
+def test_a_rank_that_fails_or_hangs_ends_the_run_with_an_error(tmp_path, fault):
+    start = time.time()
+    message = "rank 1 fails on purpose" if fault == "raise" else "imed out"  # gloo: "Timed out waiting ... for recv"
+    with pytest.raises(torch.multiprocessing.ProcessRaisedException, match=message):
+        torch.multiprocessing.spawn(ddp_rank, args=(2, free_port(), str(tmp_path), fault), nprocs=2)
+    assert time.time() - start < 50  # the group's 10 s timeout, not the sleeping rank's 60 s

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import functools
 import glob
 import hashlib
@@ -916,7 +917,9 @@ def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0, make=scene_sampl
     """The samples of all scenes in `seeds`, concatenated (see scene_samples; `make` reads one scene, by seed or,
     for nuScenes, by name; a scene without samples is {}). workers > 1 makes scenes in parallel processes (same
     result)."""
-    seeds = list(seeds)
+    rank, world = distributed()
+    every = list(seeds)
+    seeds = every[rank::world]  # under torchrun each rank makes its share; all gather them below
     if workers > 1 and len(seeds) > 1:
         import multiprocessing
 
@@ -925,6 +928,10 @@ def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0, make=scene_sampl
             parts = pool.starmap(make, [(cfg, s, labels) for s in seeds])
     else:
         parts = [make(cfg, s, labels) for s in seeds]
+    if world > 1:
+        shares = [None] * world
+        torch.distributed.all_gather_object(shares, parts)
+        parts = [shares[i % world][i // world] for i in range(len(every))]  # back in the order of the seeds
     parts = [p for p in parts if p]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
 
@@ -1724,10 +1731,14 @@ class UniWorld(nn.Module):
         if task in ("detection", "motion"):  # start the heatmaps (and vehicle cells) at p ~ 0.1, CenterNet's prior
             nn.init.constant_(self.head[-1].bias[: 1 if task == "detection" else 2 + cfg.future_frames], -2.2)
 
-    def forward(self, batch):
-        """batch: the INPUTS of a sample (see Encoder) -> the head's output."""
-        bev, _ = self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"])
-        return self.head(bev)
+    def forward(self, batch, objective=None):
+        """batch: the INPUTS of a sample (see Encoder) -> the head's output; for the pre-training `objective` "3d"
+        or "4d" with the current keyframe's depth logits (B*N, Dd, h, w), for "depth" those logits alone (depth
+        pre-training trains the image encoder on its own)."""
+        if objective == "depth":
+            return self.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
+        bev, depth_logits = self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"])
+        return self.head(bev) if objective is None else (self.head(bev), depth_logits)
 
 
 # ---- 8. Loss ----------------------------------------------------------------
@@ -1870,20 +1881,49 @@ def depth_loss(logits, target):
 # loop with a freshly initialised encoder.
 
 
+DDP_TIMEOUT = 600  # s that a rank waits in a collective for the others before the run fails, instead of hanging
+
+
+def distributed():
+    """(this process's rank, the number of processes): torchrun's once main has joined its group, else (0, 1)."""
+    if not torch.distributed.is_initialized():
+        return 0, 1
+    return torch.distributed.get_rank(), torch.distributed.get_world_size()
+
+
+def join_process_group(device, timeout=DDP_TIMEOUT):
+    """Under torchrun (RANK, WORLD_SIZE, ... in the environment) join its process group, nccl on CUDA and gloo on
+    the CPU, silence every rank's printing but rank 0's, and return this rank's device; else return `device`."""
+    if "RANK" not in os.environ:
+        return device
+    cuda = torch.device(device).type == "cuda"
+    torch.distributed.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(seconds=timeout))
+    if distributed()[0]:
+        sys.stdout = open(os.devnull, "w")  # rank 0 alone prints
+    return f"cuda:{os.environ['LOCAL_RANK']}" if cuda else device
+
+
 def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", log_every=25, after_step=None):
     """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
     cfg.batch_size samples, in shuffled epochs; after_step(step, model), if
-    given, is called after every step. Returns the loss history."""
+    given, is called after every step. Returns the loss history. Under
+    torchrun the model is wrapped in DistributedDataParallel and each rank
+    takes its own cfg.batch_size samples of a step: the global batch is
+    cfg.batch_size x the ranks. Each rank's BatchNorm normalises its own
+    samples (DDP's default; rank 0's running statistics are broadcast)."""
     model.to(device).train()
+    rank, world = distributed()
+    net = model if world == 1 else nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
     gen = np.random.default_rng(cfg.seed)
     n = len(data["images"])
     history = []
     start = time.time()
-    order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size // n + 1)])  # shuffled epochs
+    order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size * world // n + 1)])  # epochs
     for step in range(steps):
-        loss = loss_fn(model, data, np.sort(order[step * cfg.batch_size : (step + 1) * cfg.batch_size]))
+        first = (step * world + rank) * cfg.batch_size  # this rank's shard of the step's global batch
+        loss = loss_fn(net, data, np.sort(order[first : first + cfg.batch_size]))
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -1933,12 +1973,9 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
     def loss_fn(model, data, idx):
         batch = to_device(data, idx, device, INPUTS + needs)
         if objective == "depth":  # the current keyframe's images, each on its own
-            logits = model.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
-            return depth_loss(logits, batch["lidar_depth"].flatten(0, 1))
-        inputs = [batch[k] for k in INPUTS]
-        bev, depth_logits = model.encoder(*inputs)  # (B, C' * D, H, W), (B*N, Dd, h, w)
-        logits = model.head(bev)[:, :T]  # (B, T, D, H, W)
-        total = focal_loss(logits, batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
+            return depth_loss(model(batch, objective), batch["lidar_depth"].flatten(0, 1))
+        logits, depth_logits = model(batch, objective)  # (B, T, D, H, W), (B*N, Dd, h, w)
+        total = focal_loss(logits[:, :T], batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
         if "lidar_depth" in batch:
             total = total + cfg.depth_weight * depth_loss(depth_logits, batch["lidar_depth"].flatten(0, 1))
         return total
@@ -2691,6 +2728,9 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
     start = time.time()
     demo = name == "demo"
     steps = cfg.finetune_steps * (1 if name in ("demo", "convergence") else EXPERIMENT_FINETUNE)
+    world = distributed()[1]
+    if world > 1:
+        print(f"data-parallel over {world} processes: each step's batch is {world} x {cfg.batch_size}, at lr {cfg.lr}")
     runs = []
     for s in range(seeds):
         c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=steps)
@@ -2703,12 +2743,14 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
     print_results(summary, seeds, cfg)
     print_claims(claims)
     folder = out if demo else os.path.join(out, f"{name}-{cfg.seed}-{cfg.seed + seeds - 1}")
+    if distributed()[0]:  # rank 0 alone writes
+        return None
     if demo:
         demo_figures(cfg, runs[0], ev, models, folder, device)
     else:
         save_figure(plot_experiment(name, summary, seeds, cfg), os.path.join(folder, f"{name}.png"))
     res = dict(experiment=name, seeds=seeds, seconds=round(time.time() - start, 1), config=dataclasses.asdict(cfg))
-    res.update(claims=claims, runs=[records(rows, keep_loss=demo) for rows in runs])  # the demo plots its losses
+    res.update(claims=claims, runs=[records(rows) for rows in runs])
     write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
     print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
@@ -2725,12 +2767,11 @@ def summarize(runs):
     return summary
 
 
-def records(table, keep_loss=True):
-    """{(task, fraction, arm): metrics} -> a list of dicts, for JSON; without the loss histories unless keep_loss."""
-    out = [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
-    for row in out:
-        if not keep_loss:
-            row.pop("loss", None)
+def records(table):
+    """{(task, fraction, arm): metrics} -> a list of dicts, for JSON, without the loss histories."""
+    out = []
+    for (task, fraction, arm), metrics in table.items():
+        out.append(dict(task=task, fraction=fraction, arm=arm, **{k: v for k, v in metrics.items() if k != "loss"}))
     return out
 
 
@@ -3012,11 +3053,7 @@ def plot_experiment(name, summary, seeds, cfg: Config):
     return fig
 
 
-def training_step(model, opt, batch):
-    loss = focal_loss(model(batch), batch["occupancy"])
-    opt.zero_grad()
-    loss.backward()
-    opt.step()
+BENCH_STEPS = 10  # pre-training steps --bench times (after a first one that warms up)
 
 
 def median_ms(fn):
@@ -3024,26 +3061,21 @@ def median_ms(fn):
     return 1000 * float(np.median(timeit.repeat(fn, number=1, repeat=10)[1:]))
 
 
-def bench_step(cfg: Config, batch):
-    """A pre-training step of a fresh model on batch, ready to time."""
-    model = UniWorld(cfg)
-    opt = torch.optim.AdamW(model.parameters(), fused=True)
-    return functools.partial(training_step, model, opt, batch)
-
-
 def run_bench(cfg: Config):
-    """What sets the demo's time, as medians of repeats: rendering, and a pre-training step in ms and in GFLOP/s,
+    """What sets the demo's time: rendering (the median of repeats), and pre-training steps in ms and in GFLOP/s,
     next to a plain float32 matrix multiply's GFLOP/s, the most this machine gives."""
     t_render = median_ms(functools.partial(render_frame, make_scene(cfg, 0), 0, cfg))
     print(f"render one keyframe (6 images {cfg.image_size} and a LiDAR sweep): {t_render:.1f} ms")
-    data = scene_samples(cfg, 1, ("occupancy",))
-    batch = to_device(data, list(range(cfg.batch_size)), "cpu", INPUTS + ("occupancy",))
+    data = scene_samples(cfg, 1, pretraining_labels(cfg, "4d"))
     with FlopCounterMode(display=False) as counter:
-        bench_step(cfg, batch)()
+        pretrain(cfg, data, steps=1, log_every=0)
     gflop = counter.get_total_flops() / 1e9
-    step_ms = median_ms(bench_step(cfg, batch))
+    start = time.perf_counter()
+    pretrain(cfg, data, steps=1 + BENCH_STEPS, log_every=0)
+    step_ms = 1000 * (time.perf_counter() - start) / (1 + BENCH_STEPS)
     speed = f"{step_ms:.1f} ms, {gflop:.2f} GFLOP, {gflop / step_ms * 1000:.1f} GFLOP/s"
-    print(f"one pre-training step (batch {cfg.batch_size}; forward, backward, AdamW): {speed}")
+    print(f"a pre-training step (batch {cfg.batch_size}; forward, backward, AdamW): {speed}")
+    print(f"  {cfg.batch_size / step_ms * 1000:.1f} samples/s on each of {distributed()[1]} process(es)")
     a = torch.randn(1024, 1024)
     matmul = 2 * 1024**3 / 1e6 / median_ms(functools.partial(torch.mm, a, a))
     print(f"a 1024 x 1024 float32 matrix multiply: {matmul:.1f} GFLOP/s")
@@ -3070,6 +3102,7 @@ def main(argv=None):
     add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
+    args.device = join_process_group(args.device)  # under torchrun; nothing without it
     cfg = Config(seed=args.seed, nuscenes=args.nuscenes, version=args.version)
     cfg = dataclasses.replace(cfg, **(QUICK if args.quick else {}))
     for item in args.set:
@@ -3082,14 +3115,10 @@ def main(argv=None):
             parser.error(f"--set {item}: {e}")
     if (args.seeds is not None and args.seeds < 1) or args.workers < 0:
         parser.error("--seeds must be >= 1 and --workers >= 0")
-    try:
-        device = torch.device(args.device)
-    except RuntimeError:
-        parser.error(f"--device {args.device}: not a torch device; use cpu or cuda")
-    if device.type not in ("cpu", "cuda"):
-        parser.error(f"--device {args.device}: uniworld runs on cpu or cuda")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
+    kind = args.device.split(":")[0]
+    if kind not in ("cpu", "cuda") or kind == "cuda" and not torch.cuda.is_available():
+        here = "a" if torch.cuda.is_available() else "no"
+        parser.error(f"--device {args.device}: uniworld runs on cpu or cuda ({here} CUDA device here); use cpu or cuda")
     if args.demo or args.experiment:
         name = "demo" if args.demo else args.experiment
         folder = args.out or ("runs/demo" if args.demo else "runs")
