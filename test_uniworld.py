@@ -1332,51 +1332,51 @@ def differences(a, b, path=""):
 
 
 @pytest.mark.parametrize("name", [e for e in uw.EXPERIMENTS if e != "demo"])
-def test_every_experiment_runs_quick(tmp_path, name):
-    out = run_cli("--experiment", name, "--quick", "--out", str(tmp_path), cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
+def test_every_experiment_runs_quick(tmp_path, name, capsys):
+    uw.main(["--experiment", name, "--quick", "--workers", "0", "--out", str(tmp_path)])  # in this process: faster
+    stdout = capsys.readouterr().out
     folder = tmp_path / f"{name}-0-0"  # NAME-SEED-LASTSEED
     res = json.load(open(folder / "results.json"))
     assert res["experiment"] == name and res["seeds"] == 1 and len(res["runs"]) == 1
-    check_claims(res, out.stdout)
+    check_claims(res, stdout)
     arms, _, tasks, _ = uw.EXPERIMENTS[name]
     fine_tuned = {r["arm"] for r in res["runs"][0] if r["task"] in uw.TASKS and r["fraction"]}
     assert fine_tuned == (set(arms) if tasks else set())
     assert all({"map", "nds", "mATE", "mAVE"} <= set(r) for r in res["runs"][0] if r["task"] == "detection")
     assert os.path.getsize(folder / f"{name}.png") > 1000
-    table = run_cli("--table", str(tmp_path), cwd=tmp_path).stdout.splitlines()  # the results document
+    uw.main(["--table", str(tmp_path)])
+    table = capsys.readouterr().out.splitlines()  # the results document
     full = table[table.index(f"## `{name}`") + 6 :]  # the experiment's table: every claim, at its seeds and pooled
     assert len(full) == len(res["claims"])
     for c, line in zip(res["claims"], full):
         assert line.startswith(f"| {c['claim']} |") and line.count(uw.verdict_text(c)) == 2, line  # one set = pooled
 
 
-def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path):
+def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path, capsys):
     args = ("--demo", "--quick", "--seed", "3", "--workers", "0", "--set", "finetune_steps=2", "--out", "o")
     out = run_cli(*args, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     res = json.load(open(tmp_path / "o" / "results.json"))
     assert res["config"]["seed"] == 3 and res["config"]["finetune_steps"] == 2
-    assert {len(r["loss"]) for r in res["runs"][0] if r["task"] in uw.TASKS and r["fraction"]} == {
-        2
-    }  # two fine-tuning steps each
+    fine_tuned = [line for line in out.stdout.splitlines() if line.lstrip().startswith("finetune")]
+    assert len(fine_tuned) == 9 and all(" step    2/2 " in line for line in fine_tuned)  # two steps each
     assert run_cli("--make-data", "d", cwd=tmp_path).returncode == 0 and (tmp_path / "d" / "scenes.npz").exists()
     # two seeds in a row: the second renders its scenes in worker processes forked after training (it once hung)
     two = run_cli("--experiment", "loss", "--quick", "--seeds", "2", "--out", "e", cwd=tmp_path)
     assert two.returncode == 0 and json.load(open(tmp_path / "e" / "loss-0-1" / "results.json"))["seeds"] == 2
-    for args, message in [
+    bad_input = [
         (("--demo", "--set", "no_such_field=3"), "no field 'no_such_field'"),
         (("--demo", "--set", "voxel_size=[0.7,1,0.5]"), "whole voxels"),
         (("--experiment", "label-efficiency", "--seeds", "0"), "--seeds must be >= 1"),
         (("--experiment", "no-such-experiment"), "invalid choice"),
-    ]:
-        bad = run_cli(*args, cwd=tmp_path)
-        assert bad.returncode != 0 and message in bad.stderr, (args, bad.stderr[-300:])
-    bad = run_cli("--demo", "--device", "tpu9", cwd=tmp_path)
-    assert bad.returncode != 0 and bad.stderr.strip().splitlines()[-1].endswith("use cpu or cuda"), bad.stderr
+        (("--demo", "--device", "tpu9"), "use cpu or cuda"),
+    ]
     if not torch.cuda.is_available():
-        bad = run_cli("--demo", "--device", "cuda", cwd=tmp_path)
-        assert bad.returncode != 0 and "no CUDA" in bad.stderr
+        bad_input.append((("--demo", "--device", "cuda"), "no CUDA device here"))
+    for args, message in bad_input:  # argparse's errors, checked in this process: each exits with status 2
+        with pytest.raises(SystemExit) as exit_status:
+            uw.main(list(args))
+        assert exit_status.value.code == 2 and message in capsys.readouterr().err, args
 
 
 # ---- notebooks --------------------------------------------------------------------
