@@ -1324,10 +1324,12 @@ def yaw_quaternion(yaw, camera=False):
 
 
 def link(rows):
-    """Chain rows in order by their prev and next tokens, '' at the ends, as nuScenes does."""
+    """Chain rows in order by their prev and next tokens, '' at the ends, as nuScenes does; the first and the last
+    token (a scene's or an instance's first_ and last_ tokens)."""
     tokens = ["", *(row["token"] for row in rows), ""]
     for i, row in enumerate(rows):
         row.update(prev=tokens[i], next=tokens[i + 2])
+    return tokens[1], tokens[-2]
 
 
 def export_nuscenes(cfg: Config, root):
@@ -1349,19 +1351,31 @@ def export_nuscenes(cfg: Config, root):
 
     def path(filename):
         """The export's file `filename`, its folder made."""
-        os.makedirs(os.path.dirname(os.path.join(root, filename)), exist_ok=True)
-        return os.path.join(root, filename)
+        full = os.path.join(root, filename)
+        os.makedirs(os.path.dirname(full), exist_ok=True)
+        return full
 
     intrinsics, cam2ego, _ = camera_rig(cfg)
-    for i, channel in enumerate(NUSCENES_CAMERAS):
+    for channel, intr, c2e in zip(NUSCENES_CAMERAS, intrinsics, cam2ego):  # a sensor and its sensor2ego, by channel
+        yaw = math.atan2(c2e[1, 2], c2e[0, 2])  # where its z axis points
         add("sensor", channel, channel=channel, modality="camera")
-        yaw = math.atan2(cam2ego[i, 1, 2], cam2ego[i, 0, 2])  # where its z axis points
-        row = add("calibrated_sensor", channel, sensor_token=channel, camera_intrinsic=intrinsics[i].tolist())
-        row.update(translation=cam2ego[i, :3, 3].tolist(), rotation=yaw_quaternion(yaw, camera=True))
+        add(
+            "calibrated_sensor",
+            channel,
+            sensor_token=channel,
+            camera_intrinsic=intr.tolist(),
+            translation=c2e[:3, 3].tolist(),
+            rotation=yaw_quaternion(yaw, camera=True),
+        )
     add("sensor", "LIDAR_TOP", channel="LIDAR_TOP", modality="lidar")
-    row = add("calibrated_sensor", "LIDAR_TOP", sensor_token="LIDAR_TOP", translation=[0, 0, LIDAR_HEIGHT])
-    row.update(rotation=yaw_quaternion(-math.pi / 2), camera_intrinsic=[])  # x right, y forward
-    lidar2ego = pose_matrix(row)
+    lidar = add(
+        "calibrated_sensor",
+        "LIDAR_TOP",
+        sensor_token="LIDAR_TOP",
+        translation=[0, 0, LIDAR_HEIGHT],
+        rotation=yaw_quaternion(-math.pi / 2),  # x right, y forward
+        camera_intrinsic=[],
+    )
     first = {cls: name for name, cls in reversed(LIDARSEG_CLASSES.items())}  # one category per class: its first name
     for cls, name in first.items():
         add("category", name, name=name, index=cls, description=name)
@@ -1369,12 +1383,11 @@ def export_nuscenes(cfg: Config, root):
     splits = {pool: [f"scene-{seed}" for seed in scene_seeds(cfg, pool)] for pool in "pretrain labelled eval".split()}
     add("map", "toy", log_tokens=sum(splits.values(), []), category="semantic_prior", filename="maps/toy.png")
     Image.new("L", (1, 1)).save(path("maps/toy.png"))  # NuScenes opens a map mask per map; a log per scene
-    for seed in itertools.chain(*map(functools.partial(scene_seeds, cfg), splits)):
-        export_scene(cfg, seed, add, path, lidar2ego)
+    for pool in splits:
+        for seed in scene_seeds(cfg, pool):
+            export_scene(cfg, seed, add, path, pose_matrix(lidar))
     for name, rows in {**tables, "splits": splits}.items():
-        write_atomic(
-            os.path.join(root, TOY_VERSION, f"{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v))
-        )
+        write_atomic(path(f"{TOY_VERSION}/{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v)))
 
 
 def export_scene(cfg: Config, seed, add, path, lidar2ego):
@@ -1391,18 +1404,33 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
     counts = {}  # keyframe -> the LiDAR returns on every box
     samples = []
 
-    def record(channel, kf, t, key, ext):
-        """The sample_data row of a sensor's frame at time t, with its own ego pose; its file's path."""
+    def record(channel, kf, t, key, ext, height=0, width=0):
+        """The sample_data row of a sensor's frame at time t (of keyframe kf's sample), with its own ego pose; its
+        file's path."""
         stamp = START_US + round(t * 1e6)
         token = f"{name}__{channel}__{stamp}"  # as nuScenes names the files
         pose = ego_pose(scene, t)
-        rotation = yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0]))
-        add("ego_pose", token, translation=pose[:3, 3].tolist(), rotation=rotation, timestamp=stamp)
-        height, width = cfg.image_size if ext == "jpg" else (0, 0)
+        add(
+            "ego_pose",
+            token,
+            translation=pose[:3, 3].tolist(),
+            rotation=yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0])),
+            timestamp=stamp,
+        )
         filename = f"{'samples' if key else 'sweeps'}/{channel}/{token}.{ext}"
-        row = add("sample_data", token, sample_token=f"{name}-{kf}", ego_pose_token=token, timestamp=stamp)
-        row.update(calibrated_sensor_token=channel, fileformat=ext[:3], is_key_frame=key, filename=filename)
-        row.update(height=height, width=width)
+        row = add(
+            "sample_data",
+            token,
+            sample_token=f"{name}-{kf}",
+            ego_pose_token=token,
+            timestamp=stamp,
+            calibrated_sensor_token=channel,
+            fileformat=ext[:3],
+            is_key_frame=key,
+            filename=filename,
+            height=height,
+            width=width,
+        )
         chains.setdefault(channel, []).append(row)
         return path(filename)
 
@@ -1411,13 +1439,15 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         samples.append(add("sample", f"{name}-{kf}", timestamp=START_US + round(t * 1e6), scene_token=name))
         images = np.round(render_frame(scene, kf, cfg, lidar=False)["images"] * 255).astype(np.uint8)  # the toy's
         for channel, im in zip(NUSCENES_CAMERAS, images):
-            file = record(channel, kf, t, True, "jpg")
+            file = record(channel, kf, t, True, "jpg", *cfg.image_size)
             Image.fromarray(im.transpose(1, 2, 0)).save(file, quality=95, subsampling=0)  # 4:4:4: no chroma blur
-        for sweep in range((kf - 1) * per + 1, kf * per + 1) if kf > keyframes[0] else [kf * per]:
-            t = sweep * cfg.keyframe_dt / per  # as cached_sweep times them; a sweep belongs to the next keyframe
+        # the sweeps after the previous keyframe up to kf's own (a sweep belongs to the next keyframe); the first
+        # keyframe has only its own
+        for sweep in range(max((kf - 1) * per + 1, keyframes[0] * per), kf * per + 1):
+            t = sweep * cfg.keyframe_dt / per  # as cached_sweep times them
             file = record("LIDAR_TOP", kf, t, sweep == kf * per, "pcd.bin")
             ranges, cls, box = lidar_cast(scene, t, cfg)
-            ring = np.indices(ranges.shape)[0][np.isfinite(ranges)]  # (P,) the beam of every return
+            ring = np.nonzero(np.isfinite(ranges))[0]  # (P,) the beam of every return
             points, cls, box = lidar_returns(ranges, cls, box, cfg)
             sensor = transform(np.linalg.inv(lidar2ego), points)
             np.column_stack([sensor, np.zeros(len(sensor)), ring]).astype(np.float32).tofile(file)
@@ -1425,22 +1455,47 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         token = chains["LIDAR_TOP"][-1]["token"]
         seg = add("lidarseg", token, sample_data_token=token, filename=f"lidarseg/{TOY_VERSION}/{token}.bin")
         cls.astype(np.uint8).tofile(path(seg["filename"]))
-    for rows in [samples, *chains.values()]:
+    for rows in chains.values():
         link(rows)
     add("log", name, logfile=name, vehicle="toy", date_captured="", location="toy world")
-    ends = dict(first_sample_token=samples[0]["token"], last_sample_token=samples[-1]["token"])
-    add("scene", name, name=name, log_token=name, nbr_samples=len(samples), description=f"seed {seed}", **ends)
+    first, last = link(samples)
+    add(
+        "scene",
+        name,
+        name=name,
+        log_token=name,
+        nbr_samples=len(samples),
+        description=f"seed {seed}",
+        first_sample_token=first,
+        last_sample_token=last,
+    )
     for j in np.nonzero(scene.box_class == VEHICLE)[0]:
         instance = f"{name}-vehicle-{j}"
-        length, width, height = 2 * scene.box_half[j]
-        box = dict(size=[width, length, height], rotation=yaw_quaternion(scene.box_yaw[j]), attribute_tokens=[])
-        box.update(instance_token=instance, visibility_token="4", num_radar_pts=0)
-        anns = [add("sample_annotation", f"{instance}-{kf}", sample_token=f"{name}-{kf}", **box) for kf in keyframes]
-        for kf, ann in zip(keyframes, anns):
-            ann.update(translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(), num_lidar_pts=int(counts[kf][j]))
-        link(anns)
-        ends = dict(first_annotation_token=anns[0]["token"], last_annotation_token=anns[-1]["token"])
-        add("instance", instance, category_token="vehicle.car", nbr_annotations=len(anns), **ends)
+        anns = [
+            add(
+                "sample_annotation",
+                f"{instance}-{kf}",
+                sample_token=f"{name}-{kf}",
+                size=(2 * scene.box_half[j])[[1, 0, 2]].tolist(),  # (width, length, height), nuScenes' order
+                rotation=yaw_quaternion(scene.box_yaw[j]),
+                attribute_tokens=[],
+                instance_token=instance,
+                visibility_token="4",
+                num_radar_pts=0,
+                translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(),
+                num_lidar_pts=int(counts[kf][j]),
+            )
+            for kf in keyframes
+        ]
+        first, last = link(anns)
+        add(
+            "instance",
+            instance,
+            category_token="vehicle.car",
+            nbr_annotations=len(anns),
+            first_annotation_token=first,
+            last_annotation_token=last,
+        )
 
 
 def bench_nuscenes(cfg: Config):
