@@ -1022,10 +1022,17 @@ def to_device(data, idx, device, keys=INPUTS):
 
 NUSCENES_CAMERAS = "CAM_FRONT CAM_FRONT_RIGHT CAM_FRONT_LEFT CAM_BACK CAM_BACK_LEFT CAM_BACK_RIGHT".split()  # the rig's
 # the detection challenge's 5 vehicle classes (bus: two categories); not the emergency vehicles
-NUSCENES_VEHICLES = "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction"
-LIDARSEG_CLASSES = {"flat.driveable_surface": ROAD, "flat.sidewalk": SIDEWALK, "flat.terrain": TERRAIN}
-LIDARSEG_CLASSES.update({"static.manmade": BUILDING, "static.vegetation": VEGETATION})
-LIDARSEG_CLASSES.update(dict.fromkeys(NUSCENES_VEHICLES.split(), VEHICLE))  # lidarseg name -> class; others: dropped
+NUSCENES_VEHICLES = (
+    "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction".split()
+)
+LIDARSEG_CLASSES = {  # lidarseg name -> class; others: dropped
+    "flat.driveable_surface": ROAD,
+    "flat.sidewalk": SIDEWALK,
+    "flat.terrain": TERRAIN,
+    "static.manmade": BUILDING,
+    "static.vegetation": VEGETATION,
+    **dict.fromkeys(NUSCENES_VEHICLES, VEHICLE),
+}
 LABEL_FREE = ("occupancy", "lidar_depth")  # made from the LiDAR alone: all that pre-training may read
 EGO_BODY = (1.0, 2.7)  # half extents (x right, y forward) of the ego car around LIDAR_TOP, m: its returns are dropped
 MOVING_SPEED = 0.3  # m/s: a vehicle faster moves (a guess at parked ones' jitter on nuScenes; toy cars: >= 0.5 or 0)
@@ -1116,22 +1123,25 @@ def box_velocity(table, ann, max_time_diff=1.5):
 
 @functools.cache
 def nuscenes_vehicles(root, version):
-    """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order: {sample token: (instance
-    tokens (M,), boxes (M, 9) as (x, y, z, length, width, height, yaw, vx, vy))}. nuScenes gives sizes as (w, l,
-    h); the velocity is box_velocity's, and 0 where that is NaN (as mmdetection3d sets it)."""
+    """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order, as ego_boxes takes world
+    boxes: {sample token: (instance tokens (M,), centres (M, 3), sizes (M, 3) as (length, width, height), yaws
+    (M,), velocities (M, 2))}. nuScenes gives sizes as (w, l, h); the velocity is box_velocity's, and 0 where
+    that is NaN (as mmdetection3d sets it)."""
     table = functools.partial(nuscenes_table, root, version)
     out = {s: ([], []) for s in table("sample")}
     for ann in table("sample_annotation").values():
-        if (
-            table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
-            in NUSCENES_VEHICLES.split()
-        ):
+        category = table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
+        if category in NUSCENES_VEHICLES:
             width, length, height = ann["size"]
             yaw = math.atan2(*quaternion_matrix(ann["rotation"])[[1, 0], 0])  # atan2(R[1, 0], R[0, 0])
             velocity = np.nan_to_num(box_velocity(table, ann)[:2])
-            out[ann["sample_token"]][0].append(ann["instance_token"])
-            out[ann["sample_token"]][1].append([*ann["translation"], length, width, height, yaw, *velocity])
-    return {s: (tokens, np.reshape(boxes, (-1, 9))) for s, (tokens, boxes) in out.items()}
+            tokens, boxes = out[ann["sample_token"]]
+            tokens.append(ann["instance_token"])
+            boxes.append([*ann["translation"], length, width, height, yaw, *velocity])
+    for s, (tokens, boxes) in out.items():
+        boxes = np.reshape(boxes, (-1, 9))  # (M, 9) as (x, y, z, length, width, height, yaw, vx, vy)
+        out[s] = (tokens, boxes[:, :3], boxes[:, 3:6], boxes[:, 6], boxes[:, 7:])
+    return out
 
 
 def nuscenes_samples(cfg: Config, name, labels=LABELS):
@@ -1178,11 +1188,11 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         return path
 
     @functools.cache
-    def image(token):
-        """A camera frame's JPEG (3, Hi, Wi) uint8, resized to image_size."""
+    def image(sample, channel):
+        """A sample's camera frame, its JPEG (3, Hi, Wi) uint8 resized to image_size."""
         from PIL import Image
 
-        with Image.open(file(table("sample_data")[token])) as im:
+        with Image.open(file(keyframe[sample, channel])) as im:
             im.draft("RGB", (wid, hgt))  # a JPEG decodes at 1/2, 1/4 or 1/8 scale where that still covers the size
             return np.asarray(im.convert("RGB").resize((wid, hgt), Image.BILINEAR)).transpose(2, 0, 1)
 
@@ -1197,23 +1207,26 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         """A LIDAR_TOP frame's returns (P, 3) in its sensor frame, less the ego's body, and which of the file's
         points they are (P0,) bool, for lidarseg."""
         points = np.fromfile(file(table("sample_data")[token]), np.float32).reshape(-1, 5)[:, :3]  # x, y, z
-        keep = (np.abs(points[:, 0]) >= EGO_BODY[0]) | (np.abs(points[:, 1]) >= EGO_BODY[1])
+        keep = (np.abs(points[:, :2]) >= EGO_BODY).any(1)  # outside the body's rectangle in x or y
         return points[keep], keep
 
-    def fused(i, ref, half=half):
+    def in_ego(row, i):
+        """A LIDAR_TOP row's returns (P, 3) in the ego frame of keyframe i."""
+        return transform(np.linalg.inv(ego2world[i]) @ sensor2world(row), cloud(row["token"])[0])
+
+    def fused(i, ref):
         """The LiDAR of keyframes i - half .. i + half and every sweep between them, in the ego frame of ref."""
         rows = [lidar[i - half]]
         while rows[-1]["token"] != lidar[i + half]["token"]:
             rows.append(table("sample_data")[rows[-1]["next"]])
-        world2ref = np.linalg.inv(ego2world[ref])
-        return np.concatenate([transform(world2ref @ sensor2world(r), cloud(r["token"])[0]) for r in rows])
+        return np.concatenate([in_ego(r, ref) for r in rows])
 
-    def holding(points, s, moving=False):
-        """The motion id (...) int16 of the vehicle of sample s (a moving one if `moving`) that holds each world
+    def holding(points, k, moving=False):
+        """The motion id (...) int16 of the vehicle of keyframe k (a moving one if `moving`) that holds each world
         point of points (..., 3); 0 where none does."""
-        tokens, boxes = nuscenes_vehicles(cfg.nuscenes, cfg.version)[s]
-        keep = (np.hypot(boxes[:, 7], boxes[:, 8]) > MOVING_SPEED) | (not moving)
-        j = boxes_holding(boxes[:, :3], boxes[:, 3:6] / 2, boxes[:, 6], points, keep)
+        tokens, centres, sizes, yaws, velocities = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[k]]
+        keep = (np.hypot(*velocities.T) > MOVING_SPEED) | (not moving)
+        j = boxes_holding(centres, sizes / 2, yaws, points, keep)
         return np.array([0] + [ids.setdefault(t, len(ids) + 1) for t in tokens], np.int16)[j]
 
     def semantic(i):
@@ -1224,8 +1237,8 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         files = {r["sample_data_token"]: r for r in table("lidarseg").values()}
         grid = np.zeros(cfg.grid_shape, np.int8)
         for row in lidar[i - half : i + half + 1]:
-            points, keep = cloud(row["token"])
-            idx, inside = voxel_index(transform(np.linalg.inv(ego2world[i]) @ sensor2world(row), points), cfg)
+            idx, inside = voxel_index(in_ego(row, i), cfg)
+            keep = cloud(row["token"])[1]
             np.maximum.at(grid, idx, lut[np.fromfile(file(files[row["token"]]), np.uint8)[keep][inside]])
         return grid
 
@@ -1235,34 +1248,35 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         if name == "occupancy":
             return np.stack([voxelize(fused(i + k, i), cfg) for k in range(T)])
         if name == "lidar_depth":
-            return depth_targets(fused(i, i, 0), sample["intrinsics"], sample["cam2ego"], cfg)
+            return depth_targets(in_ego(lidar[i], i), sample["intrinsics"], sample["cam2ego"], cfg)
         if name == "semantic":
             return semantic(i)
         if name == "moving":
-            return widen_moving([holding(centres, samples[i + k], moving=True) > 0 for k in range(T)], cfg)
+            return widen_moving([holding(centres, i + k, moving=True) > 0 for k in range(T)], cfg)
         if name == "motion":
-            return np.stack([holding(centres[cfg.ground_layer + 1], samples[i + k]) for k in range(T)])
+            return np.stack([holding(centres[cfg.ground_layer + 1], i + k) for k in range(T)])
         if name == "boxes":
-            world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]][1]
-            return pad_boxes(ego_boxes(ego2world[i], world[:, :3], world[:, 3:6], world[:, 6], world[:, 7:], True, cfg))
+            _, *world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]]
+            return pad_boxes(ego_boxes(ego2world[i], *world, True, cfg))
         raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
 
     ego2world = [pose(r, "ego_pose") for r in lidar]
-    out = {}
+    out = []
     for i in range(max(cfg.history_frames, half), len(samples) - T + 1 - half):
         cameras = [keyframe[samples[i], c] for c in NUSCENES_CAMERAS]
         world2now = np.linalg.inv(ego2world[i])
-        history = range(i - cfg.history_frames, i + 1)  # oldest first
-        images = [[image(keyframe[samples[j], c]["token"]) for c in NUSCENES_CAMERAS] for j in history]
-        past2now = np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4)
-        sample = dict(images=np.array(images), past2now=past2now.astype(np.float32))  # (1 + h, N, 3, Hi, Wi)
-        cam2ego = np.array([world2now @ sensor2world(r) for r in cameras], np.float32)
-        sample.update(intrinsics=np.array([intrinsics(r) for r in cameras], np.float32), cam2ego=cam2ego)
-        sample.update(scene=int(name.split("-")[-1]), keyframe=i)
+        history = range(i - cfg.history_frames, i + 1)
+        sample = dict(  # images (1 + h, N, 3, Hi, Wi), oldest first
+            images=np.array([[image(samples[j], c) for c in NUSCENES_CAMERAS] for j in history]),
+            past2now=np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4).astype(np.float32),
+            intrinsics=np.array([intrinsics(r) for r in cameras], np.float32),
+            cam2ego=np.array([world2now @ sensor2world(r) for r in cameras], np.float32),
+            scene=int(name.split("-")[-1]),
+            keyframe=i,
+        )
         sample.update({k: label(k, i, sample) for k in labels})
-        for k, v in sample.items():
-            out.setdefault(k, []).append(v)
-    return {k: np.stack(v) for k, v in out.items()}
+        out.append(sample)
+    return {k: np.stack([s[k] for s in out]) for k in out[0]} if out else {}
 
 
 def cached_samples(cfg: Config, name, labels, cache=None):
