@@ -1086,15 +1086,19 @@ def nuscenes_split(cfg: Config, pool):
     'labelled' are both the train scenes (of v1.0-mini or v1.0-trainval)."""
     folder = os.path.join(cfg.nuscenes, cfg.version)
     if not os.path.isdir(folder):
-        fix = f"--nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), --version its tables"
-        raise FileNotFoundError(f"{folder}: no such folder; {fix}")
+        raise FileNotFoundError(
+            f"{folder}: no such folder; --nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), "
+            "--version its tables"
+        )
     path = os.path.join(folder, "splits.json")
     if os.path.exists(path):
         return json.load(open(path))[pool]
     val = {"v1.0-mini": MINI_VAL, "v1.0-trainval": VAL_SCENES}.get(cfg.version)
     if val is None:
-        layout = '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
-        raise ValueError(f"{path}: missing, and {cfg.version} has no official split here; write one: {layout}")
+        raise ValueError(
+            f"{path}: missing, and {cfg.version} has no official split here; write one: "
+            '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
+        )
     names = sorted(s["name"] for s in nuscenes_table(cfg.nuscenes, cfg.version, "scene").values())
     return [n for n in names if (n[-4:] in val.split()) == (pool == "eval")]
 
@@ -1518,8 +1522,15 @@ def bench_nuscenes(cfg: Config):
     reads, an estimate for v1.0-mini's 404 keyframes, and the same scene re-read from the cache (run_bench)."""
     import tempfile
 
-    dense = dict(lidar_azimuths=1084, sweeps_between=9, keyframes_per_scene=1)
-    dense = dataclasses.replace(cfg, **dense, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1)
+    dense = dataclasses.replace(
+        cfg,
+        lidar_azimuths=1084,
+        sweeps_between=9,
+        keyframes_per_scene=1,
+        pretrain_scenes=1,
+        labelled_scenes=1,
+        eval_scenes=1,
+    )
     with tempfile.TemporaryDirectory() as root:
         export_nuscenes(dense, root)
         dense = dataclasses.replace(dense, nuscenes=root, version=TOY_VERSION)
@@ -1528,12 +1539,14 @@ def bench_nuscenes(cfg: Config):
         ms = 1000 * np.median(timeit.repeat(functools.partial(nuscenes_samples, dense, name), number=1, repeat=5))
         cpu = 200 * (time.process_time() - cpu)  # ms per read, on all threads: what a busy machine does not inflate
         points = np.mean([os.path.getsize(f) / 20 for f in glob.glob(f"{root}/*/LIDAR_TOP/*.bin")])
-        cached = functools.partial(cached_samples, dense, name, LABELS, os.path.join(root, "cache"))
+        cached = functools.partial(cached_samples, dense, name, LABELS, f"{root}/cache")
         cached_ms = 1000 * np.median(timeit.repeat(cached, number=1, repeat=5)[1:])  # the first one writes it
-    what = f"{points:.0f} returns a sweep, {dense.fused_keyframes} keyframes x {dense.sweeps_between + 1} sweeps fused"
-    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms ({cpu:.0f} ms of CPU)")
-    print(f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every")
-    print(f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe")
+    print(
+        f"nuScenes: a keyframe's inputs and every label ({points:.0f} returns a sweep, {dense.fused_keyframes} "
+        f"keyframes x {dense.sweeps_between + 1} sweeps fused): {ms:.0f} ms ({cpu:.0f} ms of CPU)\n"
+        f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every\n"
+        f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe"
+    )
 
 
 # ---- 7. Model ---------------------------------------------------------------
