@@ -1029,10 +1029,17 @@ def to_device(data, idx, device, keys=INPUTS):
 
 NUSCENES_CAMERAS = "CAM_FRONT CAM_FRONT_RIGHT CAM_FRONT_LEFT CAM_BACK CAM_BACK_LEFT CAM_BACK_RIGHT".split()  # the rig's
 # the detection challenge's 5 vehicle classes (bus: two categories); not the emergency vehicles
-NUSCENES_VEHICLES = "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction"
-LIDARSEG_CLASSES = {"flat.driveable_surface": ROAD, "flat.sidewalk": SIDEWALK, "flat.terrain": TERRAIN}
-LIDARSEG_CLASSES.update({"static.manmade": BUILDING, "static.vegetation": VEGETATION})
-LIDARSEG_CLASSES.update(dict.fromkeys(NUSCENES_VEHICLES.split(), VEHICLE))  # lidarseg name -> class; others: dropped
+NUSCENES_VEHICLES = (
+    "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction".split()
+)
+LIDARSEG_CLASSES = {  # lidarseg name -> class; others: dropped
+    "flat.driveable_surface": ROAD,
+    "flat.sidewalk": SIDEWALK,
+    "flat.terrain": TERRAIN,
+    "static.manmade": BUILDING,
+    "static.vegetation": VEGETATION,
+    **dict.fromkeys(NUSCENES_VEHICLES, VEHICLE),
+}
 LABEL_FREE = ("occupancy", "lidar_depth")  # made from the LiDAR alone: all that pre-training may read
 EGO_BODY = (1.0, 2.7)  # half extents (x right, y forward) of the ego car around LIDAR_TOP, m: its returns are dropped
 MOVING_SPEED = 0.3  # m/s: a vehicle faster moves (a guess at parked ones' jitter on nuScenes; toy cars: >= 0.5 or 0)
@@ -1086,15 +1093,19 @@ def nuscenes_split(cfg: Config, pool):
     'labelled' are both the train scenes (of v1.0-mini or v1.0-trainval)."""
     folder = os.path.join(cfg.nuscenes, cfg.version)
     if not os.path.isdir(folder):
-        fix = f"--nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), --version its tables"
-        raise FileNotFoundError(f"{folder}: no such folder; {fix}")
+        raise FileNotFoundError(
+            f"{folder}: no such folder; --nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), "
+            "--version its tables"
+        )
     path = os.path.join(folder, "splits.json")
     if os.path.exists(path):
         return json.load(open(path))[pool]
     val = {"v1.0-mini": MINI_VAL, "v1.0-trainval": VAL_SCENES}.get(cfg.version)
     if val is None:
-        layout = '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
-        raise ValueError(f"{path}: missing, and {cfg.version} has no official split here; write one: {layout}")
+        raise ValueError(
+            f"{path}: missing, and {cfg.version} has no official split here; write one: "
+            '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
+        )
     names = sorted(s["name"] for s in nuscenes_table(cfg.nuscenes, cfg.version, "scene").values())
     return [n for n in names if (n[-4:] in val.split()) == (pool == "eval")]
 
@@ -1123,22 +1134,25 @@ def box_velocity(table, ann, max_time_diff=1.5):
 
 @functools.cache
 def nuscenes_vehicles(root, version):
-    """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order: {sample token: (instance
-    tokens (M,), boxes (M, 9) as (x, y, z, length, width, height, yaw, vx, vy))}. nuScenes gives sizes as (w, l,
-    h); the velocity is box_velocity's, and 0 where that is NaN (as mmdetection3d sets it)."""
+    """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order, as ego_boxes takes world
+    boxes: {sample token: (instance tokens (M,), centres (M, 3), sizes (M, 3) as (length, width, height), yaws
+    (M,), velocities (M, 2))}. nuScenes gives sizes as (w, l, h); the velocity is box_velocity's, and 0 where
+    that is NaN (as mmdetection3d sets it)."""
     table = functools.partial(nuscenes_table, root, version)
     out = {s: ([], []) for s in table("sample")}
     for ann in table("sample_annotation").values():
-        if (
-            table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
-            in NUSCENES_VEHICLES.split()
-        ):
+        category = table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
+        if category in NUSCENES_VEHICLES:
             width, length, height = ann["size"]
             yaw = math.atan2(*quaternion_matrix(ann["rotation"])[[1, 0], 0])  # atan2(R[1, 0], R[0, 0])
             velocity = np.nan_to_num(box_velocity(table, ann)[:2])
-            out[ann["sample_token"]][0].append(ann["instance_token"])
-            out[ann["sample_token"]][1].append([*ann["translation"], length, width, height, yaw, *velocity])
-    return {s: (tokens, np.reshape(boxes, (-1, 9))) for s, (tokens, boxes) in out.items()}
+            tokens, boxes = out[ann["sample_token"]]
+            tokens.append(ann["instance_token"])
+            boxes.append([*ann["translation"], length, width, height, yaw, *velocity])
+    for s, (tokens, boxes) in out.items():
+        boxes = np.reshape(boxes, (-1, 9))  # (M, 9) as (x, y, z, length, width, height, yaw, vx, vy)
+        out[s] = (tokens, boxes[:, :3], boxes[:, 3:6], boxes[:, 6], boxes[:, 7:])
+    return out
 
 
 def nuscenes_samples(cfg: Config, name, labels=LABELS):
@@ -1185,11 +1199,11 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         return path
 
     @functools.cache
-    def image(token):
-        """A camera frame's JPEG (3, Hi, Wi) uint8, resized to image_size."""
+    def image(sample, channel):
+        """A sample's camera frame, its JPEG (3, Hi, Wi) uint8 resized to image_size."""
         from PIL import Image
 
-        with Image.open(file(table("sample_data")[token])) as im:
+        with Image.open(file(keyframe[sample, channel])) as im:
             im.draft("RGB", (wid, hgt))  # a JPEG decodes at 1/2, 1/4 or 1/8 scale where that still covers the size
             return np.asarray(im.convert("RGB").resize((wid, hgt), Image.BILINEAR)).transpose(2, 0, 1)
 
@@ -1204,23 +1218,26 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         """A LIDAR_TOP frame's returns (P, 3) in its sensor frame, less the ego's body, and which of the file's
         points they are (P0,) bool, for lidarseg."""
         points = np.fromfile(file(table("sample_data")[token]), np.float32).reshape(-1, 5)[:, :3]  # x, y, z
-        keep = (np.abs(points[:, 0]) >= EGO_BODY[0]) | (np.abs(points[:, 1]) >= EGO_BODY[1])
+        keep = (np.abs(points[:, :2]) >= EGO_BODY).any(1)  # outside the body's rectangle in x or y
         return points[keep], keep
 
-    def fused(i, ref, half=half):
+    def in_ego(row, i):
+        """A LIDAR_TOP row's returns (P, 3) in the ego frame of keyframe i."""
+        return transform(np.linalg.inv(ego2world[i]) @ sensor2world(row), cloud(row["token"])[0])
+
+    def fused(i, ref):
         """The LiDAR of keyframes i - half .. i + half and every sweep between them, in the ego frame of ref."""
         rows = [lidar[i - half]]
         while rows[-1]["token"] != lidar[i + half]["token"]:
             rows.append(table("sample_data")[rows[-1]["next"]])
-        world2ref = np.linalg.inv(ego2world[ref])
-        return np.concatenate([transform(world2ref @ sensor2world(r), cloud(r["token"])[0]) for r in rows])
+        return np.concatenate([in_ego(r, ref) for r in rows])
 
-    def holding(points, s, moving=False):
-        """The motion id (...) int16 of the vehicle of sample s (a moving one if `moving`) that holds each world
+    def holding(points, k, moving=False):
+        """The motion id (...) int16 of the vehicle of keyframe k (a moving one if `moving`) that holds each world
         point of points (..., 3); 0 where none does."""
-        tokens, boxes = nuscenes_vehicles(cfg.nuscenes, cfg.version)[s]
-        keep = (np.hypot(boxes[:, 7], boxes[:, 8]) > MOVING_SPEED) | (not moving)
-        j = boxes_holding(boxes[:, :3], boxes[:, 3:6] / 2, boxes[:, 6], points, keep)
+        tokens, centres, sizes, yaws, velocities = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[k]]
+        keep = (np.hypot(*velocities.T) > MOVING_SPEED) | (not moving)
+        j = boxes_holding(centres, sizes / 2, yaws, points, keep)
         return np.array([0] + [ids.setdefault(t, len(ids) + 1) for t in tokens], np.int16)[j]
 
     def semantic(i):
@@ -1231,8 +1248,8 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         files = {r["sample_data_token"]: r for r in table("lidarseg").values()}
         grid = np.zeros(cfg.grid_shape, np.int8)
         for row in lidar[i - half : i + half + 1]:
-            points, keep = cloud(row["token"])
-            idx, inside = voxel_index(transform(np.linalg.inv(ego2world[i]) @ sensor2world(row), points), cfg)
+            idx, inside = voxel_index(in_ego(row, i), cfg)
+            keep = cloud(row["token"])[1]
             np.maximum.at(grid, idx, lut[np.fromfile(file(files[row["token"]]), np.uint8)[keep][inside]])
         return grid
 
@@ -1242,34 +1259,35 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         if name == "occupancy":
             return np.stack([voxelize(fused(i + k, i), cfg) for k in range(T)])
         if name == "lidar_depth":
-            return depth_targets(fused(i, i, 0), sample["intrinsics"], sample["cam2ego"], cfg)
+            return depth_targets(in_ego(lidar[i], i), sample["intrinsics"], sample["cam2ego"], cfg)
         if name == "semantic":
             return semantic(i)
         if name == "moving":
-            return widen_moving([holding(centres, samples[i + k], moving=True) > 0 for k in range(T)], cfg)
+            return widen_moving([holding(centres, i + k, moving=True) > 0 for k in range(T)], cfg)
         if name == "motion":
-            return np.stack([holding(centres[cfg.ground_layer + 1], samples[i + k]) for k in range(T)])
+            return np.stack([holding(centres[cfg.ground_layer + 1], i + k) for k in range(T)])
         if name == "boxes":
-            world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]][1]
-            return pad_boxes(ego_boxes(ego2world[i], world[:, :3], world[:, 3:6], world[:, 6], world[:, 7:], True, cfg))
+            _, *world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]]
+            return pad_boxes(ego_boxes(ego2world[i], *world, True, cfg))
         raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
 
     ego2world = [pose(r, "ego_pose") for r in lidar]
-    out = {}
+    out = []
     for i in range(max(cfg.history_frames, half), len(samples) - T + 1 - half):
         cameras = [keyframe[samples[i], c] for c in NUSCENES_CAMERAS]
         world2now = np.linalg.inv(ego2world[i])
-        history = range(i - cfg.history_frames, i + 1)  # oldest first
-        images = [[image(keyframe[samples[j], c]["token"]) for c in NUSCENES_CAMERAS] for j in history]
-        past2now = np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4)
-        sample = dict(images=np.array(images), past2now=past2now.astype(np.float32))  # (1 + h, N, 3, Hi, Wi)
-        cam2ego = np.array([world2now @ sensor2world(r) for r in cameras], np.float32)
-        sample.update(intrinsics=np.array([intrinsics(r) for r in cameras], np.float32), cam2ego=cam2ego)
-        sample.update(scene=int(name.split("-")[-1]), keyframe=i)
+        history = range(i - cfg.history_frames, i + 1)
+        sample = dict(  # images (1 + h, N, 3, Hi, Wi), oldest first
+            images=np.array([[image(samples[j], c) for c in NUSCENES_CAMERAS] for j in history]),
+            past2now=np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4).astype(np.float32),
+            intrinsics=np.array([intrinsics(r) for r in cameras], np.float32),
+            cam2ego=np.array([world2now @ sensor2world(r) for r in cameras], np.float32),
+            scene=int(name.split("-")[-1]),
+            keyframe=i,
+        )
         sample.update({k: label(k, i, sample) for k in labels})
-        for k, v in sample.items():
-            out.setdefault(k, []).append(v)
-    return {k: np.stack(v) for k, v in out.items()}
+        out.append(sample)
+    return {k: np.stack([s[k] for s in out]) for k in out[0]} if out else {}
 
 
 def cached_samples(cfg: Config, name, labels, cache=None):
@@ -1331,10 +1349,12 @@ def yaw_quaternion(yaw, camera=False):
 
 
 def link(rows):
-    """Chain rows in order by their prev and next tokens, '' at the ends, as nuScenes does."""
+    """Chain rows in order by their prev and next tokens, '' at the ends, as nuScenes does; the first and the last
+    token (a scene's or an instance's first_ and last_ tokens)."""
     tokens = ["", *(row["token"] for row in rows), ""]
     for i, row in enumerate(rows):
         row.update(prev=tokens[i], next=tokens[i + 2])
+    return tokens[1], tokens[-2]
 
 
 def export_nuscenes(cfg: Config, root):
@@ -1356,19 +1376,31 @@ def export_nuscenes(cfg: Config, root):
 
     def path(filename):
         """The export's file `filename`, its folder made."""
-        os.makedirs(os.path.dirname(os.path.join(root, filename)), exist_ok=True)
-        return os.path.join(root, filename)
+        full = os.path.join(root, filename)
+        os.makedirs(os.path.dirname(full), exist_ok=True)
+        return full
 
     intrinsics, cam2ego, _ = camera_rig(cfg)
-    for i, channel in enumerate(NUSCENES_CAMERAS):
+    for channel, intr, c2e in zip(NUSCENES_CAMERAS, intrinsics, cam2ego):  # a sensor and its sensor2ego, by channel
+        yaw = math.atan2(c2e[1, 2], c2e[0, 2])  # where its z axis points
         add("sensor", channel, channel=channel, modality="camera")
-        yaw = math.atan2(cam2ego[i, 1, 2], cam2ego[i, 0, 2])  # where its z axis points
-        row = add("calibrated_sensor", channel, sensor_token=channel, camera_intrinsic=intrinsics[i].tolist())
-        row.update(translation=cam2ego[i, :3, 3].tolist(), rotation=yaw_quaternion(yaw, camera=True))
+        add(
+            "calibrated_sensor",
+            channel,
+            sensor_token=channel,
+            camera_intrinsic=intr.tolist(),
+            translation=c2e[:3, 3].tolist(),
+            rotation=yaw_quaternion(yaw, camera=True),
+        )
     add("sensor", "LIDAR_TOP", channel="LIDAR_TOP", modality="lidar")
-    row = add("calibrated_sensor", "LIDAR_TOP", sensor_token="LIDAR_TOP", translation=[0, 0, LIDAR_HEIGHT])
-    row.update(rotation=yaw_quaternion(-math.pi / 2), camera_intrinsic=[])  # x right, y forward
-    lidar2ego = pose_matrix(row)
+    lidar = add(
+        "calibrated_sensor",
+        "LIDAR_TOP",
+        sensor_token="LIDAR_TOP",
+        translation=[0, 0, LIDAR_HEIGHT],
+        rotation=yaw_quaternion(-math.pi / 2),  # x right, y forward
+        camera_intrinsic=[],
+    )
     first = {cls: name for name, cls in reversed(LIDARSEG_CLASSES.items())}  # one category per class: its first name
     for cls, name in first.items():
         add("category", name, name=name, index=cls, description=name)
@@ -1376,12 +1408,11 @@ def export_nuscenes(cfg: Config, root):
     splits = {pool: [f"scene-{seed}" for seed in scene_seeds(cfg, pool)] for pool in "pretrain labelled eval".split()}
     add("map", "toy", log_tokens=sum(splits.values(), []), category="semantic_prior", filename="maps/toy.png")
     Image.new("L", (1, 1)).save(path("maps/toy.png"))  # NuScenes opens a map mask per map; a log per scene
-    for seed in itertools.chain(*map(functools.partial(scene_seeds, cfg), splits)):
-        export_scene(cfg, seed, add, path, lidar2ego)
+    for pool in splits:
+        for seed in scene_seeds(cfg, pool):
+            export_scene(cfg, seed, add, path, pose_matrix(lidar))
     for name, rows in {**tables, "splits": splits}.items():
-        write_atomic(
-            os.path.join(root, TOY_VERSION, f"{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v))
-        )
+        write_atomic(path(f"{TOY_VERSION}/{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v)))
 
 
 def export_scene(cfg: Config, seed, add, path, lidar2ego):
@@ -1398,18 +1429,33 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
     counts = {}  # keyframe -> the LiDAR returns on every box
     samples = []
 
-    def record(channel, kf, t, key, ext):
-        """The sample_data row of a sensor's frame at time t, with its own ego pose; its file's path."""
+    def record(channel, kf, t, key, ext, height=0, width=0):
+        """The sample_data row of a sensor's frame at time t (of keyframe kf's sample), with its own ego pose; its
+        file's path."""
         stamp = START_US + round(t * 1e6)
         token = f"{name}__{channel}__{stamp}"  # as nuScenes names the files
         pose = ego_pose(scene, t)
-        rotation = yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0]))
-        add("ego_pose", token, translation=pose[:3, 3].tolist(), rotation=rotation, timestamp=stamp)
-        height, width = cfg.image_size if ext == "jpg" else (0, 0)
+        add(
+            "ego_pose",
+            token,
+            translation=pose[:3, 3].tolist(),
+            rotation=yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0])),
+            timestamp=stamp,
+        )
         filename = f"{'samples' if key else 'sweeps'}/{channel}/{token}.{ext}"
-        row = add("sample_data", token, sample_token=f"{name}-{kf}", ego_pose_token=token, timestamp=stamp)
-        row.update(calibrated_sensor_token=channel, fileformat=ext[:3], is_key_frame=key, filename=filename)
-        row.update(height=height, width=width)
+        row = add(
+            "sample_data",
+            token,
+            sample_token=f"{name}-{kf}",
+            ego_pose_token=token,
+            timestamp=stamp,
+            calibrated_sensor_token=channel,
+            fileformat=ext[:3],
+            is_key_frame=key,
+            filename=filename,
+            height=height,
+            width=width,
+        )
         chains.setdefault(channel, []).append(row)
         return path(filename)
 
@@ -1418,13 +1464,15 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         samples.append(add("sample", f"{name}-{kf}", timestamp=START_US + round(t * 1e6), scene_token=name))
         images = np.round(render_frame(scene, kf, cfg, lidar=False)["images"] * 255).astype(np.uint8)  # the toy's
         for channel, im in zip(NUSCENES_CAMERAS, images):
-            file = record(channel, kf, t, True, "jpg")
+            file = record(channel, kf, t, True, "jpg", *cfg.image_size)
             Image.fromarray(im.transpose(1, 2, 0)).save(file, quality=95, subsampling=0)  # 4:4:4: no chroma blur
-        for sweep in range((kf - 1) * per + 1, kf * per + 1) if kf > keyframes[0] else [kf * per]:
-            t = sweep * cfg.keyframe_dt / per  # as cached_sweep times them; a sweep belongs to the next keyframe
+        # the sweeps after the previous keyframe up to kf's own (a sweep belongs to the next keyframe); the first
+        # keyframe has only its own
+        for sweep in range(max((kf - 1) * per + 1, keyframes[0] * per), kf * per + 1):
+            t = sweep * cfg.keyframe_dt / per  # as cached_sweep times them
             file = record("LIDAR_TOP", kf, t, sweep == kf * per, "pcd.bin")
             ranges, cls, box = lidar_cast(scene, t, cfg)
-            ring = np.indices(ranges.shape)[0][np.isfinite(ranges)]  # (P,) the beam of every return
+            ring = np.nonzero(np.isfinite(ranges))[0]  # (P,) the beam of every return
             points, cls, box = lidar_returns(ranges, cls, box, cfg)
             sensor = transform(np.linalg.inv(lidar2ego), points)
             np.column_stack([sensor, np.zeros(len(sensor)), ring]).astype(np.float32).tofile(file)
@@ -1432,22 +1480,47 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         token = chains["LIDAR_TOP"][-1]["token"]
         seg = add("lidarseg", token, sample_data_token=token, filename=f"lidarseg/{TOY_VERSION}/{token}.bin")
         cls.astype(np.uint8).tofile(path(seg["filename"]))
-    for rows in [samples, *chains.values()]:
+    for rows in chains.values():
         link(rows)
     add("log", name, logfile=name, vehicle="toy", date_captured="", location="toy world")
-    ends = dict(first_sample_token=samples[0]["token"], last_sample_token=samples[-1]["token"])
-    add("scene", name, name=name, log_token=name, nbr_samples=len(samples), description=f"seed {seed}", **ends)
+    first, last = link(samples)
+    add(
+        "scene",
+        name,
+        name=name,
+        log_token=name,
+        nbr_samples=len(samples),
+        description=f"seed {seed}",
+        first_sample_token=first,
+        last_sample_token=last,
+    )
     for j in np.nonzero(scene.box_class == VEHICLE)[0]:
         instance = f"{name}-vehicle-{j}"
-        length, width, height = 2 * scene.box_half[j]
-        box = dict(size=[width, length, height], rotation=yaw_quaternion(scene.box_yaw[j]), attribute_tokens=[])
-        box.update(instance_token=instance, visibility_token="4", num_radar_pts=0)
-        anns = [add("sample_annotation", f"{instance}-{kf}", sample_token=f"{name}-{kf}", **box) for kf in keyframes]
-        for kf, ann in zip(keyframes, anns):
-            ann.update(translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(), num_lidar_pts=int(counts[kf][j]))
-        link(anns)
-        ends = dict(first_annotation_token=anns[0]["token"], last_annotation_token=anns[-1]["token"])
-        add("instance", instance, category_token="vehicle.car", nbr_annotations=len(anns), **ends)
+        anns = [
+            add(
+                "sample_annotation",
+                f"{instance}-{kf}",
+                sample_token=f"{name}-{kf}",
+                size=(2 * scene.box_half[j])[[1, 0, 2]].tolist(),  # (width, length, height), nuScenes' order
+                rotation=yaw_quaternion(scene.box_yaw[j]),
+                attribute_tokens=[],
+                instance_token=instance,
+                visibility_token="4",
+                num_radar_pts=0,
+                translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(),
+                num_lidar_pts=int(counts[kf][j]),
+            )
+            for kf in keyframes
+        ]
+        first, last = link(anns)
+        add(
+            "instance",
+            instance,
+            category_token="vehicle.car",
+            nbr_annotations=len(anns),
+            first_annotation_token=first,
+            last_annotation_token=last,
+        )
 
 
 def bench_nuscenes(cfg: Config):
@@ -1456,8 +1529,15 @@ def bench_nuscenes(cfg: Config):
     reads, an estimate for v1.0-mini's 404 keyframes, and the same scene re-read from the cache (run_bench)."""
     import tempfile
 
-    dense = dict(lidar_azimuths=1084, sweeps_between=9, keyframes_per_scene=1)
-    dense = dataclasses.replace(cfg, **dense, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1)
+    dense = dataclasses.replace(
+        cfg,
+        lidar_azimuths=1084,
+        sweeps_between=9,
+        keyframes_per_scene=1,
+        pretrain_scenes=1,
+        labelled_scenes=1,
+        eval_scenes=1,
+    )
     with tempfile.TemporaryDirectory() as root:
         export_nuscenes(dense, root)
         dense = dataclasses.replace(dense, nuscenes=root, version=TOY_VERSION)
@@ -1466,12 +1546,14 @@ def bench_nuscenes(cfg: Config):
         ms = 1000 * np.median(timeit.repeat(functools.partial(nuscenes_samples, dense, name), number=1, repeat=5))
         cpu = 200 * (time.process_time() - cpu)  # ms per read, on all threads: what a busy machine does not inflate
         points = np.mean([os.path.getsize(f) / 20 for f in glob.glob(f"{root}/*/LIDAR_TOP/*.bin")])
-        cached = functools.partial(cached_samples, dense, name, LABELS, os.path.join(root, "cache"))
+        cached = functools.partial(cached_samples, dense, name, LABELS, f"{root}/cache")
         cached_ms = 1000 * np.median(timeit.repeat(cached, number=1, repeat=5)[1:])  # the first one writes it
-    what = f"{points:.0f} returns a sweep, {dense.fused_keyframes} keyframes x {dense.sweeps_between + 1} sweeps fused"
-    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms ({cpu:.0f} ms of CPU)")
-    print(f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every")
-    print(f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe")
+    print(
+        f"nuScenes: a keyframe's inputs and every label ({points:.0f} returns a sweep, {dense.fused_keyframes} "
+        f"keyframes x {dense.sweeps_between + 1} sweeps fused): {ms:.0f} ms ({cpu:.0f} ms of CPU)\n"
+        f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every\n"
+        f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe"
+    )
 
 
 # ---- 7. Model ---------------------------------------------------------------
