@@ -2145,10 +2145,10 @@ def iou(pred, target, mask=None):
 
 def occupancy_metrics(pred, data):
     """IoU and moving-object IoU per horizon of pred (S, T, D, H, W) against data's targets."""
-    occ, mov = data["occupancy"], data["moving"]
-    T = occ.shape[1]
-    iou_moving = [iou(pred[:, k], occ[:, k], mov[:, k]) for k in range(T)]
-    return dict(iou=[iou(pred[:, k], occ[:, k]) for k in range(T)], iou_moving=iou_moving)
+    occ = data["occupancy"]
+    horizons = range(occ.shape[1])
+    iou_moving = [iou(pred[:, k], occ[:, k], data["moving"][:, k]) for k in horizons]
+    return dict(iou=[iou(pred[:, k], occ[:, k]) for k in horizons], iou_moving=iou_moving)
 
 
 def semantic_metrics(pred, target):
@@ -2158,8 +2158,7 @@ def semantic_metrics(pred, target):
     conf = np.bincount(target.ravel().astype(np.int64) * K + pred.ravel(), minlength=K * K).reshape(K, K)
     tp = np.diag(conf)
     ious = tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1)
-    per_class = {CLASSES[k]: float(ious[k]) for k in range(1, K)}
-    return dict(miou=float(np.mean(list(per_class.values()))), per_class_iou=per_class)
+    return dict(miou=float(ious[1:].mean()), per_class_iou=dict(zip(CLASSES[1:], ious[1:].tolist())))
 
 
 def decode_boxes(out, cfg: Config, top_k=30):
@@ -2229,21 +2228,23 @@ def tp_errors(tp, scores, pairs, num_gt, min_recall=0.1):
     names = ("mATE", "mASE", "mAOE", "mAVE")
     if num_gt == 0 or not tp.any():
         return dict.fromkeys(names, 1.0)
-    p, g = np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])
+    p, g = map(np.array, zip(*pairs))  # (TP, 10) predictions, (TP, 9) ground truths
+    d = p[:, :9] - g  # (TP, 9)
     inter = np.prod(np.minimum(p[:, 3:6], g[:, 3:6]), 1)  # the boxes aligned on centre and heading
-    translation = np.hypot(p[:, 0] - g[:, 0], p[:, 1] - g[:, 1])
+    translation = np.hypot(d[:, 0], d[:, 1])
     scale = 1 - inter / (np.prod(p[:, 3:6], 1) + np.prod(g[:, 3:6], 1) - inter)
-    orientation = np.abs((p[:, 6] - g[:, 6] + np.pi) % (2 * np.pi) - np.pi)
-    velocity = np.hypot(p[:, 7] - g[:, 7], p[:, 8] - g[:, 8])
+    orientation = np.abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+    velocity = np.hypot(d[:, 7], d[:, 8])
     conf = np.interp(np.linspace(0, 1, 101), np.cumsum(tp) / num_gt, scores, right=0)  # score at each recall
     first = round(100 * min_recall) + 1
-    reached = np.nonzero(conf)[0]
-    last = reached[-1] if len(reached) else 0
+    last = max(np.nonzero(conf)[0], default=0)
+    if last < first:
+        return dict.fromkeys(names, 1.0)
     out = {}
     for name, e in zip(names, (translation, scale, orientation, velocity)):
         running = np.cumsum(e) / np.arange(1, len(e) + 1)
         at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
-        out[name] = 1.0 if last < first else float(np.mean(at_recall[first : last + 1]))
+        out[name] = float(np.mean(at_recall[first : last + 1]))
     return out
 
 
@@ -2254,11 +2255,11 @@ def detection_metrics(preds, gts):
     instead of / 10."""
     gts = [g[~np.isnan(g[:, 0])] for g in gts]
     num_gt = sum(len(g) for g in gts)
-    aps = {d: average_precision(match_boxes(preds, gts, d)[0], num_gt) for d in DIST_THRESHOLDS}
+    aps = {str(d): average_precision(match_boxes(preds, gts, d)[0], num_gt) for d in DIST_THRESHOLDS}
     err = tp_errors(*match_boxes(preds, gts, 2.0), num_gt)
     m_ap = float(np.mean(list(aps.values())))
     nds = (5 * m_ap + sum(1 - min(1.0, e) for e in err.values())) / 9
-    return dict(map=m_ap, nds=float(nds), ap={str(d): v for d, v in aps.items()}, **err)
+    return dict(map=m_ap, nds=nds, ap=aps, **err)
 
 
 def decode_motion(out, min_score=0.3, vehicle=0.5):
@@ -2294,26 +2295,24 @@ def motion_metrics(pred, true):
     if pred.shape != true.shape or pred.ndim != 4:
         raise ValueError(f"motion_metrics expects two (S, T, H, W) id maps; got {pred.shape} and {true.shape}")
     out = dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])])
-    tp = fp = fn = matched_iou = 0.0
+    matched_iou = 0.0
+    instances = 0  # true and predicted, of every sample and horizon
     for pred_seq, true_seq in zip(pred, true):
         last_match = {}  # true id -> the predicted id it was last matched to, in this sample
         for p, g in zip(pred_seq.astype(np.int64), true_seq.astype(np.int64)):
             n = max(p.max(), g.max()) + 1
             inter = np.bincount(g.ravel() * n + p.ravel(), minlength=n * n).reshape(n, n)  # [true id, predicted id]
             union = inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter
-            ious = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+            ious = inter / np.maximum(union, 1)  # 0 where the union is empty: so is the intersection
             ious[0, :] = ious[:, 0] = 0  # background is not an instance
-            pairs = np.argwhere(ious > 0.5)  # at most one per instance
-            for t, q in pairs:
-                switched = last_match.get(t, q) != q
-                tp += not switched
-                fp += switched
-                fn += switched
-                matched_iou += 0.0 if switched else ious[t, q]
+            for t, q in np.argwhere(ious > 0.5):  # at most one per instance
+                if last_match.get(t, q) == q:  # else an identity switch
+                    matched_iou += ious[t, q]
                 last_match[t] = q
-            fn += len(np.unique(g[g > 0])) - len(pairs)
-            fp += len(np.unique(p[p > 0])) - len(pairs)
-    return dict(out, vpq=float(matched_iou / max(tp + fp / 2 + fn / 2, 1.0)))
+            instances += len(np.unique(g[g > 0])) + len(np.unique(p[p > 0]))
+    # every true instance is a TP or an FN and every predicted one a TP or an FP (a switch is one FP and one FN),
+    # so TP + FP / 2 + FN / 2 = (true + predicted instances) / 2
+    return dict(out, vpq=float(matched_iou / max(instances / 2, 1.0)))
 
 
 THRESHOLDS = np.arange(0.05, 0.95, 0.05)  # the probability thresholds that fitting chooses from
@@ -2339,11 +2338,21 @@ HELD = ", held still"  # a model's own present copied to every horizon, e.g. "4D
 FOLLOW_SPEED = MAX_SPEED  # m/s: how far along its path per second the motion slope looks for a car's mass
 
 
-def box_cells(box, cells, t=0.0, grow=0.0, stretch=0.0):
+def cell_geometry(cfg: Config):
+    """What moved_present and motion_slope measure boxes against: the cells' centres (H, W, 2) in x and y, m; half
+    a cell's diagonal, m, by which a box is widened to reach every cell it touches; and the smear of the fused
+    keyframes, s: the fused target spreads a car over +-smear."""
+    cells = voxel_centers(cfg)[0, :, :, :2]
+    grow = math.hypot(*cfg.voxel_size[:2]) / 2
+    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
+    return cells, grow, smear
+
+
+def box_cells(box, cells, grow, stretch):
     """(H, W) bool: the cells whose centre, of cells (H, W, 2) in x and y, lies in the footprint of a box (x, y,
-    z, length, width, height, yaw, vx, vy) moved on for t seconds at its velocity, widened by `grow` m on every
-    side and by `stretch` m more at its front and back."""
-    loc = rotate_yaw(cells - (box[:2] + box[7:9] * t), -box[6])  # (H, W, 2) in the box's own axes
+    z, length, width, height, yaw, ...), widened by `grow` m on every side and by `stretch` m more at its front
+    and back."""
+    loc = rotate_yaw(cells - box[:2], -box[6])  # (H, W, 2) in the box's own axes
     along = np.abs(loc[..., 0]) <= box[3] / 2 + grow + stretch
     return along & (np.abs(loc[..., 1]) <= box[4] / 2 + grow)
 
@@ -2369,14 +2378,12 @@ def moved_present(data, cfg: Config):
     a forecast could do from the present knowing every speed (new walls coming into view are still missed)."""
     present = data["occupancy"][:, 0]  # (S, D, H, W)
     T = data["occupancy"].shape[1]
-    cells = voxel_centers(cfg)[0, :, :, :2]  # (H, W, 2)
-    grow = math.hypot(*cfg.voxel_size[:2]) / 2
-    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt  # s: the fused target spreads a car over +-smear
+    cells, grow, smear = cell_geometry(cfg)  # (H, W, 2), m, s
     above = cfg.ground_layer + 1
     out = np.repeat(present[:, None], T, 1)
     for s, boxes in enumerate(data["boxes"]):
         boxes = moving_boxes(boxes)
-        regions = [box_cells(b, cells, 0.0, grow, math.hypot(b[7], b[8]) * smear) for b in boxes]  # M x (H, W)
+        regions = [box_cells(b, cells, grow, math.hypot(b[7], b[8]) * smear) for b in boxes]  # M x (H, W)
         for region in regions:  # every moving vehicle leaves its place first, then each arrives at its next
             out[s, 1:, above:] &= ~region
         for box, region in zip(boxes, regions):
@@ -2398,13 +2405,11 @@ def motion_slope(occupancy, data, cfg: Config):
     that drive into the window, move too, and its shifts are whole cells. Returns [nan, slope at +1, ...]; nan
     where fewer than two moving cars have mass at both times."""
     mass = occupancy[:, :, cfg.ground_layer + 1 :].sum(2)  # (S, T, H, W)
-    S, T = mass.shape[:2]
-    cells = voxel_centers(cfg)[0, :, :, :2]  # (H, W, 2)
-    grow = math.hypot(*cfg.voxel_size[:2]) / 2
-    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
+    T = mass.shape[1]
+    cells, grow, smear = cell_geometry(cfg)  # (H, W, 2), m, s
     pairs = [[] for _ in range(T)]  # per horizon, (true, forecast) displacements in m
-    for s in range(S):
-        for box in moving_boxes(data["boxes"][s]):
+    for s, boxes in enumerate(data["boxes"]):
+        for box in moving_boxes(boxes):
             speed = math.hypot(box[7], box[8])
             rel = cells - box[:2]  # (H, W, 2)
             along = rel @ box[7:9] / speed  # (H, W): m along the car's velocity
@@ -2454,9 +2459,10 @@ def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     static = np.repeat(occ[:, :1], T, 1)
     full = np.ones_like(occ)
     rows.update({ORACLE: (oracle, oracle), STATIC: (static, static), FULL: (full, full)})
-    scores = {}
-    for name, (pred, mass) in rows.items():
-        scores[name] = dict(occupancy_metrics(pred, eval_data), slope=motion_slope(mass, eval_data, model.cfg))
+    scores = {
+        name: dict(occupancy_metrics(pred, eval_data), slope=motion_slope(mass, eval_data, model.cfg))
+        for name, (pred, mass) in rows.items()
+    }
     return scores, prob, thresholds
 
 
@@ -2474,10 +2480,9 @@ def fit_motion_thresholds(model, data, device, samples=32):
     out = predict(model, part, device)
     T = part["motion"].shape[1]
     prob = torch.sigmoid(out[:, :T]).numpy()
-    vehicles = part["motion"] > 0
-    vehicle = best_threshold(prob, vehicles)
+    vehicle = best_threshold(prob, part["motion"] > 0)
     centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), part["motion"])["vpq"])
-    return float(centre), float(vehicle)
+    return float(centre), vehicle
 
 
 def evaluate(model: UniWorld, data, device, fit_on):
