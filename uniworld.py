@@ -2502,19 +2502,25 @@ def evaluate(model: UniWorld, data, device, fit_on):
 # metres, so a plot reads like the view from above the car. Every arm keeps
 # one colour in every figure.
 
-ARM_COLORS = {"scratch": "gray", "blind": "tab:brown", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue"}
-ARM_COLORS.update({"depth": "tab:green", "depth, then 4D": "tab:olive", "4D, no history": "tab:cyan"})
-ARM_COLORS.update({"the paper's design": "indigo"})
 BASELINES = {STATIC: "k", ORACLE: "tab:purple", FULL: "tab:pink"}  # references, drawn dashed
-ARM_COLORS.update(BASELINES)
+ARM_COLORS = {
+    "scratch": "gray",
+    "blind": "tab:brown",
+    "3D pre-training": "tab:orange",
+    "4D pre-training": "tab:blue",
+    "depth": "tab:green",
+    "depth, then 4D": "tab:olive",
+    "4D, no history": "tab:cyan",
+    "the paper's design": "indigo",
+    **BASELINES,
+}
 
 
 def arm_style(arm):
-    """An arm's colour and line: a model's own present held still in the model's colour, dotted."""
+    """An arm's colour and line: a model's own present held still in the model's colour, dotted; a reference
+    (BASELINES) dashed."""
     name = arm.removesuffix(HELD)
-    if name in BASELINES:
-        return dict(color=BASELINES[name], ls="--")
-    return dict(color=ARM_COLORS.get(name), ls=":" if name != arm else "-")
+    return dict(color=ARM_COLORS.get(name), ls="--" if name in BASELINES else ":" if name != arm else "-")
 
 
 def show_bev(ax, image, cfg: Config, title="", **imshow):
@@ -2535,13 +2541,15 @@ def semantic_bev(semantic):
 
 def draw_boxes(ax, boxes, color="k"):
     """Footprints of boxes (M, >=7) (x, y, z, l, w, h, yaw, ...) on a show_bev axis, with a heading tick."""
-    limits = ax.get_xlim(), ax.get_ylim()
+    xlim, ylim = ax.get_xlim(), ax.get_ylim()
     for x, y, _, length, width, _, yaw in boxes[~np.isnan(boxes[:, 0]), :7]:
-        corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [length / 2, width / 2]
-        pts = rotate_yaw(corners, yaw) + [x, y]
-        ax.plot(pts[:, 1], pts[:, 0], color=color, lw=1)
-        ax.plot([y, y + math.sin(yaw) * length / 2], [x, x + math.cos(yaw) * length / 2], color=color, lw=1)
-    ax.set(xlim=limits[0], ylim=limits[1])  # boxes half outside the grid do not stretch the view
+        # the outline from the front left corner round to it, then the heading tick from the front's middle to the
+        # centre: two lines per box
+        path = np.array([[1, 1, -1, -1, 1, 1, 0], [1, -1, -1, 1, 1, 0, 0]]).T * [length / 2, width / 2]  # (7, 2)
+        pts = rotate_yaw(path, yaw) + [x, y]
+        ax.plot(pts[:5, 1], pts[:5, 0], color=color, lw=1)
+        ax.plot(pts[5:, 1], pts[5:, 0], color=color, lw=1)
+    ax.set(xlim=xlim, ylim=ylim)  # boxes half outside the grid do not stretch the view
 
 
 def plot_cameras(images, cfg: Config):
@@ -2568,14 +2576,12 @@ def plot_occupancy(prob, target, cfg: Config, thresholds):
     T = target.shape[0]
     z0 = cfg.ground_layer + 1  # the first layer above the ground
     forecast = prob > np.reshape(thresholds, (-1, 1, 1, 1))
-    held = np.repeat(forecast[:1], T, 0)
-    rows = [("target", target), ("4D forecast", forecast), ("held still", held)]
+    rows = [("target", target), ("4D forecast", forecast), ("held still", np.repeat(forecast[:1], T, 0))]
     scale = dict(cmap="viridis", vmin=0, vmax=target.shape[1] - z0)
     fig, axes = plt.subplots(3, T, figsize=(3 * T + 1, 9), squeeze=False)
     for r, (name, occ) in enumerate(rows):
         for k in range(T):
-            title = f"{name}, +{k * cfg.keyframe_dt:.1f} s"
-            shown = show_bev(axes[r, k], occ[k, z0:].sum(0), cfg, title, **scale)
+            shown = show_bev(axes[r, k], occ[k, z0:].sum(0), cfg, f"{name}, +{k * cfg.keyframe_dt:.1f} s", **scale)
             axes[r, k].label_outer()
     fig.colorbar(shown, ax=axes, shrink=0.6, label="occupied voxels above the ground, per cell")
     return fig
@@ -2604,10 +2610,10 @@ def plot_detections(semantic, boxes, detections, cfg: Config):
     n = int((~np.isnan(boxes[:, 0])).sum())
     best = detections[np.argsort(-detections[:, 9])[:n]]
     lowest = f", scores >= {best[-1, 9]:.2f}" if n else ""
+    bev = semantic_bev(semantic)
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5))
-    show_bev(axes[0], semantic_bev(semantic), cfg, "semantic target, true boxes (black)")
-    title = f"the {n} best detections (red{lowest})"
-    show_bev(axes[1], semantic_bev(semantic) * 0.4 + 0.6, cfg, title)
+    show_bev(axes[0], bev, cfg, "semantic target, true boxes (black)")
+    show_bev(axes[1], bev * 0.4 + 0.6, cfg, f"the {n} best detections (red{lowest})")
     for ax in axes:
         draw_boxes(ax, boxes)
     draw_boxes(axes[1], best, "red")
@@ -2615,10 +2621,11 @@ def plot_detections(semantic, boxes, detections, cfg: Config):
     return fig
 
 
-def save_figure(fig, path):
+def save_figure(fig, folder, name):
+    """Write fig to folder/name, at 100 dpi, and close it."""
     import matplotlib.pyplot as plt
 
-    write_atomic(path, lambda p: fig.savefig(p, dpi=100))
+    write_atomic(os.path.join(folder, name), lambda p: fig.savefig(p, dpi=100))
     plt.close(fig)
 
 
@@ -2633,8 +2640,9 @@ def save_figure(fig, path):
 # differences d: "holds" if mean(d) > 2 standard errors, "fails" if mean(d) <
 # -2 standard errors, a tie otherwise.
 
-METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ")
-METRIC_NAMES.update(slope="motion slope")
+METRIC_NAMES = dict(
+    miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ", slope="motion slope"
+)
 LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")  # errors: mAVE is the velocity error in m/s
 PER_HORIZON = dict(occupancy=("iou", "iou_moving", "slope"), motion=("iou",))  # a value per horizon, now to +F
 SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
@@ -2753,29 +2761,29 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
     arms, fractions, tasks, _ = EXPERIMENTS[name]
     fractions = fractions or (cfg.label_fraction,)
     start = time.time()
-    lab = dataset(cfg, "labelled", ("semantic", "boxes", "motion"), workers) if tasks else {}
+    lab = dataset(cfg, "labelled", ("semantic", "boxes", "motion"), workers)
     ev = dataset(cfg, "eval", LABELS, workers)
     if "semantic" in tasks and "semantic" not in ev:
         print("  no semantic fine-tuning: this nuScenes dataroot has no lidarseg (lidarseg.json), its labels' source")
         tasks = tuple(t for t in tasks if t != "semantic")
     labels = ("occupancy", "lidar_depth")  # every pre-training target (pretraining_labels)
-    pools = {}  # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
-    for key in {label_config(arm) for arm in arms if ARMS[arm][0]}:
-        pool_cfg = dataclasses.replace(cfg, **dict(key))
-        pools[key] = dataset(pool_cfg, "pretrain", labels, workers)
+    keys = {label_config(arm) for arm in arms if ARMS[arm][0]}
+    # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
+    pools = {key: dataset(dataclasses.replace(cfg, **dict(key)), "pretrain", labels, workers) for key in keys}
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
-    held = np.repeat(ev["motion"][:, :1], ev["motion"].shape[1], 1)  # the vehicles now, held still
-    rows = {("motion", None, ORACLE): motion_metrics(moved_vehicles(ev["motion"]), ev["motion"])}
-    rows["motion", None, STATIC] = motion_metrics(held, ev["motion"])
+    motion = ev["motion"]
+    held = np.repeat(motion[:, :1], motion.shape[1], 1)  # the vehicles now, held still
+    rows = {("motion", None, ORACLE): motion_metrics(moved_vehicles(motion), motion)}
+    rows["motion", None, STATIC] = motion_metrics(held, motion)
     states = {}
     models = {}
     for arm in arms:  # pre-training, each objective in turn, for the same total number of steps
         objectives, overrides = ARMS[arm]
         pool = pools.get(label_config(arm))
         c = dataclasses.replace(cfg, **overrides)
-        steps = cfg.pretrain_steps // max(len(objectives), 1)
         for objective in objectives:
-            model, loss = pretrain(c, pool, device, steps, objective, states.get(arm), log_every=log_every)
+            steps = cfg.pretrain_steps // len(objectives)
+            model, loss = pretrain(c, pool, device, steps, objective, states.get(arm), log_every)
             states[arm] = encoder_state(model)
         if objectives[-1:] in (("3d",), ("4d",)):
             scores, _, thresholds = evaluate_pretraining(model, pool, ev, device, objectives[-1])
@@ -2792,7 +2800,7 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
         score = functools.partial(score_at, checkpoints, scores, ev, device, part)
         models[task], loss = finetune(c, part, task, states.get(arm), device, checkpoints[-1], log_every, score)
         metrics = scores[0] if len(scores) == 1 else over_checkpoints(scores, checkpoints)
-        rows[task, fraction, arm] = dict(metrics, scenes=len(set(part["scene"].tolist())), loss=loss)
+        rows[task, fraction, arm] = dict(metrics, scenes=len(np.unique(part["scene"])), loss=loss)
     return rows, ev, models
 
 
@@ -2835,9 +2843,15 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
     if demo:
         demo_figures(cfg, runs[0], ev, models, folder, device)
     else:
-        save_figure(plot_experiment(name, summary, seeds, cfg), os.path.join(folder, f"{name}.png"))
-    res = dict(experiment=name, seeds=seeds, seconds=round(time.time() - start, 1), config=dataclasses.asdict(cfg))
-    res.update(claims=claims, runs=[records(rows) for rows in runs])
+        save_figure(plot_experiment(name, summary, seeds, cfg), folder, f"{name}.png")
+    res = dict(
+        experiment=name,
+        seeds=seeds,
+        seconds=round(time.time() - start, 1),
+        config=dataclasses.asdict(cfg),
+        claims=claims,
+        runs=[records(rows) for rows in runs],
+    )
     write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
     print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
@@ -2856,10 +2870,10 @@ def summarize(runs):
 
 def records(table):
     """{(task, fraction, arm): metrics} -> a list of dicts, for JSON, without the loss histories."""
-    out = []
-    for (task, fraction, arm), metrics in table.items():
-        out.append(dict(task=task, fraction=fraction, arm=arm, **{k: v for k, v in metrics.items() if k != "loss"}))
-    return out
+    return [
+        dict(task=task, fraction=fraction, arm=arm, **{k: v for k, v in metrics.items() if k != "loss"})
+        for (task, fraction, arm), metrics in table.items()
+    ]
 
 
 def percent(fraction):
@@ -2890,13 +2904,11 @@ def claim_text(a, b, cfg: Config):
     """What the claim "entry a beats entry b" compares, e.g. "4D pre-training vs scratch, semantic mIoU, 25%
     labels"."""
     task, fraction_a, arm_a, metric, k = a
-    fraction_b, arm_b = b[1], b[2]
+    fraction_b, arm_b = b[1:3]
     what = f"{task} {METRIC_NAMES.get(metric, metric)}"
-    horizon = None if k is None else k % (1 + cfg.future_frames)
-    if horizon == 0 and metric in PER_HORIZON.get(task, ()):
-        what += " now"
-    elif k is not None and metric in PER_HORIZON.get(task, ()):
-        what += f" at +{horizon * cfg.keyframe_dt:.1f} s"
+    if k is not None and metric in PER_HORIZON.get(task, ()):
+        horizon = k % (1 + cfg.future_frames)
+        what += f" at +{horizon * cfg.keyframe_dt:.1f} s" if horizon else " now"
     elif k is not None:  # a score over the fine-tuning checkpoints (convergence)
         what += f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps"
     if fraction_a != fraction_b:
@@ -2910,24 +2922,37 @@ def judge(claims, runs, cfg: Config):
     table per seed). With one seed there is no verdict, only which one is ahead."""
     out = []
     for a, b, paper in claims:
-        metric, k = a[3], a[4]
+        metric, k = a[3:]
         values = np.array([[rows[e[:3]][metric] for rows in runs] for e in (a, b)], float)  # (2, seeds, ...)
         values = values if k is None else values[..., k]  # (2, seeds)
         sign = -1 if metric in LOWER_IS_BETTER else 1
         d = sign * (values[0] - values[1])  # > 0 where a is better
+        diff = float(d.mean())
         se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
         if se is None:
-            verdict = "ahead" if d.mean() > 0 else "behind" if d.mean() < 0 else "level"
+            verdict = "ahead" if diff > 0 else "behind" if diff < 0 else "level"
         else:
-            verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
+            verdict = "holds" if diff > 2 * se else "fails" if diff < -2 * se else "tie"
         mean_a, mean_b = values.mean(1).tolist()
-        claim = dict(verdict=verdict, claim=claim_text(a, b, cfg), arm=row_name(a[0], a[2]), a=mean_a, b=mean_b)
-        out.append(dict(claim, diff=float(d.mean()), se=se, seeds=len(d), paper=paper))
+        out.append(
+            dict(
+                verdict=verdict,
+                claim=claim_text(a, b, cfg),
+                arm=row_name(a[0], a[2]),
+                a=mean_a,
+                b=mean_b,
+                diff=diff,
+                se=se,
+                seeds=len(d),
+                paper=paper,
+            )
+        )
     return out
 
 
-VERDICT_WORDS = dict(ahead="{} ahead", behind="{} behind", level="level")  # one seed
-VERDICT_WORDS.update(holds="holds: {} ahead", tie="tie", fails="FAILS: {} behind")  # over seeds
+VERDICT_WORDS = dict(
+    ahead="{} ahead", behind="{} behind", level="level", holds="holds: {} ahead", tie="tie", fails="FAILS: {} behind"
+)  # one seed: ahead, behind, level; over seeds: holds, tie, fails
 
 
 def verdict_text(claim):
@@ -2950,7 +2975,7 @@ def print_claims(claims):
     if claims and claims[0]["se"] is None:
         print("  One seed, so no verdicts: each line says which is ahead; the experiments decide over seeds.")
     for claim in claims:
-        print("  " + claim_line(claim))
+        print(f"  {claim_line(claim)}")
 
 
 def value_text(mean, std, seeds):
@@ -2960,36 +2985,37 @@ def value_text(mean, std, seeds):
     return f"{mean:.3f}" + (f"±{std:.3f}" if seeds > 1 else "")
 
 
-def table_rows(summary, metrics):
-    """(task, label fraction, arm, metric, means, stds) of the entries of summary that have one of `metrics`
-    {task: names}, in the order of `metrics`, then of the summary, the references (BASELINES) last."""
-    entries = sorted(summary.items(), key=lambda item: item[0][2] in BASELINES)
-    for task, names in metrics.items():
-        for metric in names:
-            for (t, fraction, arm), values in entries:
-                if t == task and metric in values:
-                    yield task, fraction, arm, metric, *values[metric]
+def print_table(header, rows, seeds):
+    """The header over the columns of cells, then per row (what, entry, cells): what, the entry's name, the cells."""
+    width = max(14 if seeds > 1 else 8, *(len(h) + 2 for h in header))
+    print(f"  {'':<68}" + "".join(f"{h:>{width}}" for h in header))
+    for what, entry, cells in rows:
+        print(f"  {what:<32}{entry:<36}" + "".join(f"{c:>{width}}" for c in cells))
 
 
 def print_rows(summary, metrics, header, seeds):
-    """One line per entry and metric of summary, a column per element of its list-valued metrics."""
-    width = max(14 if seeds > 1 else 8, *(len(h) + 2 for h in header))
-    print(f"  {'':<68}" + "".join(f"{h:>{width}}" for h in header))
-    for task, fraction, arm, metric, mean, std in table_rows(summary, metrics):
-        if not isinstance(mean, list):  # a single number: the references' VPQ next to the convergence curves
-            continue
-        what = f"{task} {METRIC_NAMES.get(metric, metric)} {labels_text(fraction)}"
-        cells = [value_text(m, s, seeds) for m, s in zip(mean, std)]
-        if arm in (STATIC, ORACLE) and metric != "slope" and header[0] == "now":  # now, both are the target
-            cells[0] = "= target"
-        print(f"  {what:<32}{row_name(task, arm):<36}" + "".join(f"{c:>{width}}" for c in cells))
+    """One line per entry of summary and list-valued metric of `metrics` {task: names}, a column per element of
+    the list; in the order of `metrics`, then of the summary, the references (BASELINES) last."""
+    entries = sorted(summary.items(), key=lambda item: item[0][2] in BASELINES)
+    rows = []
+    for task, names in metrics.items():
+        for metric in names:
+            for (t, fraction, arm), values in entries:
+                # a single number is skipped: the references' VPQ next to the convergence curves
+                if t != task or metric not in values or not isinstance(values[metric][0], list):
+                    continue
+                what = f"{task} {METRIC_NAMES.get(metric, metric)} {labels_text(fraction)}"
+                cells = [value_text(m, s, seeds) for m, s in zip(*values[metric])]
+                if arm in (STATIC, ORACLE) and metric != "slope" and header[0] == "now":  # now, both are the target
+                    cells[0] = "= target"
+                rows.append((what, row_name(task, arm), cells))
+    print_table(header, rows, seeds)
 
 
 def print_results(summary, seeds, cfg: Config):
     """The held-out means (± std over the seeds) in two tables: the metrics per horizon, then the single numbers
     (per fine-tuning checkpoint, for convergence)."""
-    T = 1 + cfg.future_frames
-    horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, T)]
+    horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, 1 + cfg.future_frames)]
     spread = " ± std" if seeds > 1 else ""
     print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
     print_rows(summary, PER_HORIZON, horizons, seeds)
@@ -3003,15 +3029,15 @@ def print_results(summary, seeds, cfg: Config):
         print("\nOver the fine-tuning steps (mAVE: the velocity error in m/s, lower is better):")
         print_rows(summary, SINGLE, [f"{n:.0f} steps" for n in steps[0]], seeds)
         return
-    columns = [(task, metric) for task, names in SINGLE.items() for metric in names]
-    columns = [(t, m) for t, m in columns if any(k[0] == t and m in v for k, v in summary.items())]
+    columns = [
+        (t, m) for t, names in SINGLE.items() for m in names if any(k[0] == t and m in v for k, v in summary.items())
+    ]
     print("\nSingle numbers (mAVE: the velocity error in m/s, lower is better):")
-    width = 14 if seeds > 1 else 8
-    print(f"  {'':<68}" + "".join(f"{METRIC_NAMES.get(m, m):>{width}}" for _, m in columns))
-    for fraction, arm in dict.fromkeys((k[1], k[2]) for k in summary if k[0] in SINGLE):
+    rows = []
+    for fraction, arm in dict.fromkeys(k[1:] for k in summary if k[0] in SINGLE):
         found = [summary.get((task, fraction, arm), {}).get(metric) for task, metric in columns]
-        cells = ["" if v is None else value_text(*v, seeds) for v in found]
-        print(f"  {labels_text(fraction):<32}{arm:<36}" + "".join(f"{c:>{width}}" for c in cells))
+        rows.append((labels_text(fraction), arm, ["" if v is None else value_text(*v, seeds) for v in found]))
+    print_table([METRIC_NAMES.get(m, m) for _, m in columns], rows, seeds)
 
 
 HEADLINES = (  # the README's table: (experiment, claim), judged over the seeds of every results file pooled
@@ -3037,9 +3063,9 @@ def load_runs(folders):
     defaults = json.loads(json.dumps(dataclasses.asdict(Config())))  # tuples as lists, as in the files
     for path in sorted(p for folder in folders for p in glob.glob(os.path.join(folder, "*", "results.json"))):
         res = json.load(open(path))
-        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["config"].items()})
-        runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
         config = res["config"]
+        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+        runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
         changed = [k for k in config if k != "seed" and config[k] != defaults[k]]
         settings = " ".join(f"{k}={json.dumps(config[k], separators=(',', ':'))}" for k in changed)
         command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']}"
@@ -3050,7 +3076,7 @@ def load_runs(folders):
 
 def markdown_row(cells):
     """A row of a markdown table."""
-    return "| " + " | ".join(cells) + " |"
+    return f"| {' | '.join(cells)} |"
 
 
 def results_table(folders):
@@ -3063,26 +3089,32 @@ def results_table(folders):
         judged[name] = {command: judge(claims, runs, cfg) for command, _, runs in sets}
         judged[name]["pooled"] = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
     command = f"python uniworld.py --table {' '.join(folders)} --write FILE"
-    lines = ["# Results", "", f"Written by `{command}` from the results.json files of those folders, made by the"]
-    lines += ["commands listed with each experiment. On held-out scenes; each claim is decided on the per-seed paired"]
-    lines += ["differences of its two entries: holds above 2 standard errors, fails below -2, a tie between.", ""]
-    lines += ["## Headline", "", markdown_row(["claim", "the paper", "the toy: a vs b", "paired difference ± s.e."])]
-    lines += [markdown_row(["---"] * 4)]
+    lines = [
+        "# Results",
+        "",
+        f"Written by `{command}` from the results.json files of those folders, made by the",
+        "commands listed with each experiment. On held-out scenes; each claim is decided on the per-seed paired",
+        "differences of its two entries: holds above 2 standard errors, fails below -2, a tie between.",
+        "",
+        "## Headline",
+        "",
+        markdown_row(["claim", "the paper", "the toy: a vs b", "paired difference ± s.e."]),
+        markdown_row(["---"] * 4),
+    ]
     for name, text in HEADLINES:
         for c in judged.get(name, {}).get("pooled", []):
             if c["claim"] == text:
-                numbers = f"{c['a']:.3f} vs {c['b']:.3f}"
-                lines.append(markdown_row([text, c["paper"] or "—", numbers, verdict_text(c)]))
+                lines.append(markdown_row([text, c["paper"] or "—", f"{c['a']:.3f} vs {c['b']:.3f}", verdict_text(c)]))
     for name, by_set in judged.items():
         sets = list(by_set)[:-1]  # the commands; "pooled" is last
-        lines += ["", f"## `{name}`", ""] + [f"- set {i + 1}: `python uniworld.py {s}`" for i, s in enumerate(sets)]
-        header = ["claim", "the paper"] + [f"set {i + 1}" for i in range(len(sets))] + ["pooled"]
+        lines += ["", f"## `{name}`", ""] + [f"- set {i}: `python uniworld.py {s}`" for i, s in enumerate(sets, 1)]
+        header = ["claim", "the paper"] + [f"set {i}" for i in range(1, len(sets) + 1)] + ["pooled"]
         lines += ["", markdown_row(header), markdown_row(["---"] * len(header))]
         paper = None
         for i, c in enumerate(by_set["pooled"]):
             shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
             paper = c["paper"]
-            lines.append(markdown_row([c["claim"], shown] + [verdict_text(by_set[s][i]) for s in sets + ["pooled"]]))
+            lines.append(markdown_row([c["claim"], shown] + [verdict_text(by[i]) for by in by_set.values()]))
     return "\n".join(lines) + "\n"
 
 
@@ -3092,15 +3124,14 @@ def demo_figures(cfg: Config, rows, ev, models, folder, device):
     first = {k: v[:1] for k, v in ev.items()}
     pre = rows["occupancy", None, P4]
     prob = torch.sigmoid(predict(models["occupancy"], first, device)).numpy()[0]
-    save_figure(plot_cameras(ev["images"][0, -1], cfg), os.path.join(folder, "cameras.png"))
-    occupancy = plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"])
-    save_figure(occupancy, os.path.join(folder, "occupancy.png"))
+    save_figure(plot_cameras(ev["images"][0, -1], cfg), folder, "cameras.png")
+    save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"]), folder, "occupancy.png")
     losses = {"pre-training": {P4: pre["loss"]}}
     losses.update({t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS})
-    save_figure(plot_losses(losses), os.path.join(folder, "losses.png"))
+    save_figure(plot_losses(losses), folder, "losses.png")
     detections = decode_boxes(predict(models["detection"], first, device), cfg)[0]
     semantic = ev["semantic"][0] if "semantic" in ev else np.zeros(cfg.grid_shape, np.int8)  # nuScenes, no lidarseg
-    save_figure(plot_detections(semantic, ev["boxes"][0], detections, cfg), os.path.join(folder, "bev.png"))
+    save_figure(plot_detections(semantic, ev["boxes"][0], detections, cfg), folder, "bev.png")
 
 
 def plot_experiment(name, summary, seeds, cfg: Config):
@@ -3116,17 +3147,17 @@ def plot_experiment(name, summary, seeds, cfg: Config):
     for ax, (task, metric, *_) in zip(axes[0], panels):
         keys = [k for k in summary if k[0] == task and metric in summary[k]]
         names = [f"{k[2]}, {labels_text(k[1])}" if k[1] else row_name(*k[::2]) for k in keys]
+        steps = summary[keys[0]].get("steps", [None])[0]  # convergence: the score over the fine-tuning steps
         for i, key in enumerate(keys):
             mean, std = summary[key][metric]
             style = arm_style(key[2])
-            if "steps" in summary[key]:  # convergence: the score over the fine-tuning steps
-                ax.errorbar(summary[key]["steps"][0], mean, std, marker="o", capsize=3, label=names[i], **style)
-                continue
-            hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
-            bar = dict(yerr=np.ravel(std)[-1], capsize=3, color=style["color"], hatch=hatch, edgecolor="k", lw=0.5)
-            ax.bar(i, np.ravel(mean)[-1], **bar)
-        if ax.get_legend_handles_labels()[0]:
-            steps = summary[keys[0]]["steps"][0]
+            if steps:
+                ax.errorbar(steps, mean, std, marker="o", capsize=3, label=names[i], **style)
+            else:
+                hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
+                bar = dict(yerr=np.ravel(std)[-1], capsize=3, color=style["color"], hatch=hatch, edgecolor="k", lw=0.5)
+                ax.bar(i, np.ravel(mean)[-1], **bar)
+        if steps:
             ax.set(xlabel="fine-tuning steps", xscale="log")
             ax.set_xticks(steps, [f"{s:.0f}" for s in steps])
             ax.minorticks_off()
@@ -3190,8 +3221,7 @@ def main(argv=None):
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
     args.device = join_process_group(args.device)  # under torchrun; nothing without it
-    cfg = Config(seed=args.seed, nuscenes=args.nuscenes, version=args.version)
-    cfg = dataclasses.replace(cfg, **(QUICK if args.quick else {}))
+    cfg = Config(seed=args.seed, nuscenes=args.nuscenes, version=args.version, **(QUICK if args.quick else {}))
     for item in args.set:
         name, _, text = item.partition("=")
         if name not in FIELDS:
