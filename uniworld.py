@@ -2131,8 +2131,8 @@ def encoder_state(model):
 def predict(model, data, device="cpu", batch_size=8):
     """Model outputs for every sample of `data`, concatenated on the CPU."""
     model.to(device).eval()
-    batches = (to_device(data, slice(i, i + batch_size), device) for i in range(0, len(data["images"]), batch_size))
-    return torch.cat([model(b).cpu() for b in batches])
+    starts = range(0, len(data["images"]), batch_size)
+    return torch.cat([model(to_device(data, slice(i, i + batch_size), device)).cpu() for i in starts])
 
 
 def iou(pred, target, mask=None):
@@ -2143,29 +2143,21 @@ def iou(pred, target, mask=None):
     return float(np.sum(pred & target) / union) if union else float("nan")
 
 
-def occupancy_metrics(pred, data):
-    """IoU and moving-object IoU per horizon of pred (S, T, D, H, W) against data's targets."""
-    occ = data["occupancy"]
-    horizons = range(occ.shape[1])
-    iou_moving = [iou(pred[:, k], occ[:, k], data["moving"][:, k]) for k in horizons]
-    return dict(iou=[iou(pred[:, k], occ[:, k]) for k in horizons], iou_moving=iou_moving)
-
-
 def semantic_metrics(pred, target):
     """Per-class IoU from the confusion matrix summed over the held-out set;
     mIoU averages the non-empty classes."""
     K = len(CLASSES)
     conf = np.bincount(target.ravel().astype(np.int64) * K + pred.ravel(), minlength=K * K).reshape(K, K)
     tp = np.diag(conf)
-    ious = tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1)
-    return dict(miou=float(ious[1:].mean()), per_class_iou=dict(zip(CLASSES[1:], ious[1:].tolist())))
+    ious = (tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1))[1:]  # the non-empty classes
+    return dict(miou=float(ious.mean()), per_class_iou=dict(zip(CLASSES[1:], ious.tolist())))
 
 
 def decode_boxes(out, cfg: Config, top_k=30):
     """Head output (B, 11, H, W) -> per sample an array (k, 10): the 9 box
     values and a score. Peaks are cells that are the maximum of their 3x3
     neighbourhood (the "NMS" of CenterPoint); the top_k scores are kept."""
-    score = torch.sigmoid(out[:, 0])
+    score = out[:, 0].sigmoid()
     peaks = score * (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0])  # (B, H, W)
     _, H, W = cfg.grid_shape
     results = []
@@ -2175,7 +2167,7 @@ def decode_boxes(out, cfg: Config, top_k=30):
         o = out[b, :, iy, ix]  # (11, k) in the head's channel order
         x = cfg.pc_range[0] + (ix + o[1]) * cfg.voxel_size[0]
         y = cfg.pc_range[1] + (iy + o[2]) * cfg.voxel_size[1]
-        boxes = torch.stack([x, y, o[3], *o[4:7].exp(), torch.atan2(o[7], o[8]), o[9], o[10], s], 1)  # (k, 10)
+        boxes = torch.stack([x, y, o[3], *o[4:7].exp(), o[7].atan2(o[8]), o[9], o[10], s], 1)  # (k, 10)
         results.append(boxes[s > 0].numpy())
     return results
 
@@ -2199,7 +2191,7 @@ def match_boxes(preds, gts, threshold):
     for score, i, j in order:
         p, g = preds[i][j], gts[i]
         dist = np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])) if len(g) else np.array([np.inf])
-        k = int(np.argmin(dist))
+        k = int(dist.argmin())
         if dist[k] < threshold:
             taken[i][k] = True
             pairs.append((p, g[k]))
@@ -2214,10 +2206,13 @@ def average_precision(tp, num_gt, min_recall=0.1, min_precision=0.1):
     and rescaled so that a perfect detector scores 1."""
     if num_gt == 0 or not tp.any():
         return 0.0
-    ctp, cfp = np.cumsum(tp), np.cumsum(~tp)
+    ctp, cfp = tp.cumsum(), np.cumsum(~tp)
     prec = np.interp(np.linspace(0, 1, 101), ctp / num_gt, ctp / (ctp + cfp), right=0)
     prec = np.clip(prec[round(100 * min_recall) + 1 :] - min_precision, 0, None)
     return float(prec.mean() / (1 - min_precision))
+
+
+TP_ERRORS = ("mATE", "mASE", "mAOE", "mAVE")  # errors, lower is better: mAVE is the velocity error in m/s
 
 
 def tp_errors(tp, scores, pairs, num_gt, min_recall=0.1):
@@ -2225,26 +2220,26 @@ def tp_errors(tp, scores, pairs, num_gt, min_recall=0.1):
     over the TPs in score order, read off at the 101 recall points through the
     score reached there, and averaged over the recalls above min_recall up to
     the largest one reached; 1 where that range is empty."""
-    names = ("mATE", "mASE", "mAOE", "mAVE")
     if num_gt == 0 or not tp.any():
-        return dict.fromkeys(names, 1.0)
+        return dict.fromkeys(TP_ERRORS, 1.0)
     p, g = map(np.array, zip(*pairs))  # (TP, 10) predictions, (TP, 9) ground truths
     d = p[:, :9] - g  # (TP, 9)
-    inter = np.prod(np.minimum(p[:, 3:6], g[:, 3:6]), 1)  # the boxes aligned on centre and heading
+    size_p, size_g = p[:, 3:6], g[:, 3:6]  # (TP, 3): length, width, height
+    inter = np.minimum(size_p, size_g).prod(1)  # the boxes aligned on centre and heading
     translation = np.hypot(d[:, 0], d[:, 1])
-    scale = 1 - inter / (np.prod(p[:, 3:6], 1) + np.prod(g[:, 3:6], 1) - inter)
-    orientation = np.abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+    scale = 1 - inter / (size_p.prod(1) + size_g.prod(1) - inter)
+    orientation = abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi)
     velocity = np.hypot(d[:, 7], d[:, 8])
-    conf = np.interp(np.linspace(0, 1, 101), np.cumsum(tp) / num_gt, scores, right=0)  # score at each recall
+    conf = np.interp(np.linspace(0, 1, 101), tp.cumsum() / num_gt, scores, right=0)  # score at each recall
     first = round(100 * min_recall) + 1
-    last = max(np.nonzero(conf)[0], default=0)
+    last = max(conf.nonzero()[0], default=0)
     if last < first:
-        return dict.fromkeys(names, 1.0)
+        return dict.fromkeys(TP_ERRORS, 1.0)
     out = {}
-    for name, e in zip(names, (translation, scale, orientation, velocity)):
-        running = np.cumsum(e) / np.arange(1, len(e) + 1)
+    for name, e in zip(TP_ERRORS, (translation, scale, orientation, velocity)):
+        running = e.cumsum() / np.arange(1, len(e) + 1)
         at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
-        out[name] = float(np.mean(at_recall[first : last + 1]))
+        out[name] = float(at_recall[first : last + 1].mean())
     return out
 
 
@@ -2271,16 +2266,16 @@ def decode_motion(out, min_score=0.3, vehicle=0.5):
     oracle about 0.96)."""
     T = (out.shape[1] - 1) // 3
     H, W = out.shape[-2:]
-    occupied = torch.sigmoid(out[:, :T]) > vehicle  # (B, T, H, W)
-    score = torch.sigmoid(out[:, T])
+    occupied = out[:, :T].sigmoid() > vehicle  # (B, T, H, W)
+    score = out[:, T].sigmoid()
     peaks = (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]) & (score > min_score)  # (B, H, W)
-    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    xy = torch.stack(torch.meshgrid(torch.arange(W), torch.arange(H), indexing="xy"))  # (2, H, W): cells' x, y
     ids = torch.zeros(occupied.shape, dtype=torch.int64)
     for b in range(len(out)):
-        centres = torch.nonzero(peaks[b]).flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
+        centres = peaks[b].nonzero().flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
         if len(centres):
             offset = out[b, T + 1 :].unflatten(0, (T, 2))  # (T, 2, H, W)
-            pointed = torch.stack([xx + offset[:, 0], yy + offset[:, 1]], -1)  # (T, H, W, 2)
+            pointed = (xy + offset).movedim(1, -1)  # (T, H, W, 2): where each cell's offset points
             nearest = torch.cdist(pointed.reshape(-1, 2), centres).argmin(1).view(T, H, W)
             ids[b] = torch.where(occupied[b], nearest + 1, 0)
     return ids.numpy()
@@ -2294,7 +2289,6 @@ def motion_metrics(pred, true):
     unmatched instances are FPs and FNs; VPQ = sum of the matched IoUs / (TP + FP / 2 + FN / 2), over everything."""
     if pred.shape != true.shape or pred.ndim != 4:
         raise ValueError(f"motion_metrics expects two (S, T, H, W) id maps; got {pred.shape} and {true.shape}")
-    out = dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])])
     matched_iou = 0.0
     instances = 0  # true and predicted, of every sample and horizon
     for pred_seq, true_seq in zip(pred, true):
@@ -2312,7 +2306,8 @@ def motion_metrics(pred, true):
             instances += len(np.unique(g[g > 0])) + len(np.unique(p[p > 0]))
     # every true instance is a TP or an FN and every predicted one a TP or an FP (a switch is one FP and one FN),
     # so TP + FP / 2 + FN / 2 = (true + predicted instances) / 2
-    return dict(out, vpq=float(matched_iou / max(instances / 2, 1.0)))
+    vpq = float(matched_iou / max(instances / 2, 1.0))
+    return dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])], vpq=vpq)
 
 
 THRESHOLDS = np.arange(0.05, 0.95, 0.05)  # the probability thresholds that fitting chooses from
@@ -2327,7 +2322,7 @@ def fit_thresholds(model, data, device, samples=32):
     """Per horizon, the probability threshold with the best IoU on (a slice of)
     the *training* data; held-out scenes never choose it."""
     part = {k: v[:samples] for k, v in data.items()}
-    prob = torch.sigmoid(predict(model, part, device)).numpy()
+    prob = predict(model, part, device).sigmoid().numpy()
     return [best_threshold(prob[:, k], part["occupancy"][:, k]) for k in range(prob.shape[1])]
 
 
@@ -2348,22 +2343,12 @@ def cell_geometry(cfg: Config):
     return cells, grow, smear
 
 
-def box_cells(box, cells, grow, stretch):
-    """(H, W) bool: the cells whose centre, of cells (H, W, 2) in x and y, lies in the footprint of a box (x, y,
-    z, length, width, height, yaw, ...), widened by `grow` m on every side and by `stretch` m more at its front
-    and back."""
-    loc = rotate_yaw(cells - box[:2], -box[6])  # (H, W, 2) in the box's own axes
-    along = np.abs(loc[..., 0]) <= box[3] / 2 + grow + stretch
-    return along & (np.abs(loc[..., 1]) <= box[4] / 2 + grow)
-
-
 def shift_cells(grid, dx, dy):
-    """grid (..., H, W) moved by dx cells along x (W) and dy cells along y (H); zeros where it moves off."""
+    """grid (..., H, W) moved by dx cells along x (W) and dy cells along y (H), |dx| <= W and |dy| <= H; zeros
+    where it moves off."""
     H, W = grid.shape[-2:]
-    out = np.zeros_like(grid)
-    to = (Ellipsis, slice(max(dy, 0), H + min(dy, 0)), slice(max(dx, 0), W + min(dx, 0)))
-    out[to] = grid[..., max(-dy, 0) : H + min(-dy, 0), max(-dx, 0) : W + min(-dx, 0)]
-    return out
+    padded = np.pad(grid, [(0, 0)] * (grid.ndim - 2) + [(H, H), (W, W)])  # (..., 3H, 3W): zeros a grid wide round it
+    return padded[..., H - dy : 2 * H - dy, W - dx : 2 * W - dx]
 
 
 def moving_boxes(boxes):
@@ -2380,10 +2365,14 @@ def moved_present(data, cfg: Config):
     T = data["occupancy"].shape[1]
     cells, grow, smear = cell_geometry(cfg)  # (H, W, 2), m, s
     above = cfg.ground_layer + 1
-    out = np.repeat(present[:, None], T, 1)
+    out = present[:, None].repeat(T, 1)
     for s, boxes in enumerate(data["boxes"]):
         boxes = moving_boxes(boxes)
-        regions = [box_cells(b, cells, grow, math.hypot(b[7], b[8]) * smear) for b in boxes]  # M x (H, W)
+        regions = []  # M x (H, W): the cells whose centre lies in a box's footprint, widened and stretched
+        for box in boxes:
+            loc = rotate_yaw(cells - box[:2], -box[6])  # (H, W, 2) in the box's own axes
+            stretch = math.hypot(box[7], box[8]) * smear  # m, at its front and at its back
+            regions.append((abs(loc[..., 0]) <= box[3] / 2 + grow + stretch) & (abs(loc[..., 1]) <= box[4] / 2 + grow))
         for region in regions:  # every moving vehicle leaves its place first, then each arrives at its next
             out[s, 1:, above:] &= ~region
         for box, region in zip(boxes, regions):
@@ -2413,11 +2402,10 @@ def motion_slope(occupancy, data, cfg: Config):
             speed = math.hypot(box[7], box[8])
             rel = cells - box[:2]  # (H, W, 2)
             along = rel @ box[7:9] / speed  # (H, W): m along the car's velocity
-            across = rel @ [-box[8], box[7]] / speed
-            lane = np.abs(across) <= box[4] / 2 + grow
+            lane = abs(rel @ [-box[8], box[7]] / speed) <= box[4] / 2 + grow  # (H, W): m across it, in its width
             for k in range(1, T):
                 t = k * cfg.keyframe_dt
-                window = lane & (np.abs(along) <= box[3] / 2 + grow + FOLLOW_SPEED * (t + smear))  # (H, W)
+                window = lane & (abs(along) <= box[3] / 2 + grow + FOLLOW_SPEED * (t + smear))  # (H, W)
                 now = mass[s, 0] * window
                 then = mass[s, k] * window
                 if now.sum() > 0 and then.sum() > 0:
@@ -2447,20 +2435,26 @@ def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     forecast, only its present held still. Returns {name: metrics}, the
     probabilities (S, T, D, H, W) and the thresholds."""
     thresholds = fit_thresholds(model, train_data, device)
-    prob = torch.sigmoid(predict(model, eval_data, device)).numpy()  # (S, T, D, H, W)
+    prob = predict(model, eval_data, device).sigmoid().numpy()  # (S, T, D, H, W)
     occ = eval_data["occupancy"]
     T = occ.shape[1]
-    held = np.repeat(prob[:, :1], T, 1)
+    held = prob[:, :1].repeat(T, 1)
     rows = {}  # name -> (the voxels its IoU scores, the occupancy its motion slope follows)
     if objective == "4d":
         rows["forecast"] = (prob > np.array(thresholds)[None, :, None, None, None], prob)
     rows["held still"] = (held > thresholds[0], held)
-    oracle = moved_present(eval_data, model.cfg)
-    static = np.repeat(occ[:, :1], T, 1)
-    full = np.ones_like(occ)
-    rows.update({ORACLE: (oracle, oracle), STATIC: (static, static), FULL: (full, full)})
-    scores = {
-        name: dict(occupancy_metrics(pred, eval_data), slope=motion_slope(mass, eval_data, model.cfg))
+    references = {
+        ORACLE: moved_present(eval_data, model.cfg),
+        STATIC: occ[:, :1].repeat(T, 1),
+        FULL: np.ones_like(occ),
+    }
+    rows.update({name: (ref, ref) for name, ref in references.items()})  # a reference's voxels are its mass too
+    scores = {  # IoU and moving-object IoU per horizon, and the motion slope
+        name: dict(
+            iou=[iou(pred[:, k], occ[:, k]) for k in range(T)],
+            iou_moving=[iou(pred[:, k], occ[:, k], eval_data["moving"][:, k]) for k in range(T)],
+            slope=motion_slope(mass, eval_data, model.cfg),
+        )
         for name, (pred, mass) in rows.items()
     }
     return scores, prob, thresholds
@@ -2478,10 +2472,10 @@ def fit_motion_thresholds(model, data, device, samples=32):
     probabilities are still low; FIERY's fixed 0.5 would find no vehicle at all."""
     part = {k: v[:samples] for k, v in data.items()}
     out = predict(model, part, device)
-    T = part["motion"].shape[1]
-    prob = torch.sigmoid(out[:, :T]).numpy()
-    vehicle = best_threshold(prob, part["motion"] > 0)
-    centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), part["motion"])["vpq"])
+    ids = part["motion"]  # (S, T, H, W)
+    prob = out[:, : ids.shape[1]].sigmoid().numpy()
+    vehicle = best_threshold(prob, ids > 0)
+    centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), ids)["vpq"])
     return float(centre), vehicle
 
 
@@ -2492,7 +2486,7 @@ def evaluate(model: UniWorld, data, device, fit_on):
     if model.task == "semantic":
         return semantic_metrics(semantic_logits(out).argmax(1).numpy(), data["semantic"])
     if model.task == "detection":
-        return detection_metrics(decode_boxes(out, model.cfg), list(data["boxes"]))
+        return detection_metrics(decode_boxes(out, model.cfg), data["boxes"])
     centre, vehicle = fit_motion_thresholds(model, fit_on, device)
     return dict(motion_metrics(decode_motion(out, centre, vehicle), data["motion"]), thresholds=[centre, vehicle])
 
