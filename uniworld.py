@@ -2541,8 +2541,8 @@ def draw_boxes(ax, boxes, color="k"):
         # centre: two lines per box
         path = np.array([[1, 1, -1, -1, 1, 1, 0], [1, -1, -1, 1, 1, 0, 0]]).T * [length / 2, width / 2]  # (7, 2)
         pts = rotate_yaw(path, yaw) + [x, y]
-        ax.plot(pts[:5, 1], pts[:5, 0], color=color, lw=1)
-        ax.plot(pts[5:, 1], pts[5:, 0], color=color, lw=1)
+        for line in (pts[:5], pts[5:]):
+            ax.plot(line[:, 1], line[:, 0], color=color, lw=1)
     ax.set(xlim=xlim, ylim=ylim)  # boxes half outside the grid do not stretch the view
 
 
@@ -2570,13 +2570,13 @@ def plot_occupancy(prob, target, cfg: Config, thresholds):
     T = target.shape[0]
     z0 = cfg.ground_layer + 1  # the first layer above the ground
     forecast = prob > np.reshape(thresholds, (-1, 1, 1, 1))
-    rows = [("target", target), ("4D forecast", forecast), ("held still", np.repeat(forecast[:1], T, 0))]
+    rows = [("target", target), ("4D forecast", forecast), ("held still", forecast[:1].repeat(T, 0))]
     scale = dict(cmap="viridis", vmin=0, vmax=target.shape[1] - z0)
     fig, axes = plt.subplots(3, T, figsize=(3 * T + 1, 9), squeeze=False)
-    for r, (name, occ) in enumerate(rows):
-        for k in range(T):
-            shown = show_bev(axes[r, k], occ[k, z0:].sum(0), cfg, f"{name}, +{k * cfg.keyframe_dt:.1f} s", **scale)
-            axes[r, k].label_outer()
+    for row, (name, occ) in zip(axes, rows):
+        for k, ax in enumerate(row):
+            shown = show_bev(ax, occ[k, z0:].sum(0), cfg, f"{name}, +{k * cfg.keyframe_dt:.1f} s", **scale)
+            ax.label_outer()
     fig.colorbar(shown, ax=axes, shrink=0.6, label="occupied voxels above the ground, per cell")
     return fig
 
