@@ -2637,7 +2637,6 @@ def save_figure(fig, folder, name):
 METRIC_NAMES = dict(
     miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ", slope="motion slope"
 )
-LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")  # errors: mAVE is the velocity error in m/s
 PER_HORIZON = dict(occupancy=("iou", "iou_moving", "slope"), motion=("iou",))  # a value per horizon, now to +F
 SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
 # a tiny budget that runs every step in seconds; its numbers mean nothing
@@ -2709,12 +2708,7 @@ CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, 
         (P4, S, HEADLINE, HELPS),
         *SEEING,
     ],
-    "depth": [
-        ("depth, then 4D", DE, HEADLINE, DD3D),
-        (P4, DE, HEADLINE, DD3D),
-        (P3, DE, HEADLINE, DD3D),
-        (DE, S, HEADLINE, ""),
-    ],
+    "depth": [(arm, DE, HEADLINE, DD3D) for arm in ("depth, then 4D", P4, P3)] + [(DE, S, HEADLINE, "")],
     "convergence": [(P4, S, CURVE, FIRST_EPOCH)],
     "fusion-frames": [
         ("3 keyframes", "1 keyframe", HEADLINE, "BEVFormer mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
@@ -2735,11 +2729,9 @@ def experiment_claims(name, cfg: Config):
     out = []
     for a, b, metrics, paper in CLAIMS[name]:
         for task, metric, *index in metrics:
-            entries = []
-            for arm in (a, b):
-                default = cfg.label_fraction if task in TASKS else None
-                arm, fraction = arm if isinstance(arm, tuple) else (arm, default)
-                entries.append((task, fraction, arm, metric, index[0] if index else None))
+            default = cfg.label_fraction if task in TASKS else None
+            arms = [arm if isinstance(arm, tuple) else (arm, default) for arm in (a, b)]  # (arm, fraction) each
+            entries = [(task, fraction, arm, metric, index[0] if index else None) for arm, fraction in arms]
             out.append((*entries, paper.get(task, "") if isinstance(paper, dict) else paper))
     return out
 
@@ -2749,7 +2741,7 @@ def label_config(arm):
     return tuple((k, v) for k, v in ARMS[arm][1].items() if k in ("fused_keyframes", "move_cars"))
 
 
-def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
+def run_seed(name, cfg: Config, device, workers, log_every):
     """One seed of an experiment: its table {(task, fraction, arm): metrics}, the held-out data and the models of
     the last arm, for the demo's figures."""
     arms, fractions, tasks, _ = EXPERIMENTS[name]
@@ -2760,15 +2752,14 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
     if "semantic" in tasks and "semantic" not in ev:
         print("  no semantic fine-tuning: this nuScenes dataroot has no lidarseg (lidarseg.json), its labels' source")
         tasks = tuple(t for t in tasks if t != "semantic")
-    labels = ("occupancy", "lidar_depth")  # every pre-training target (pretraining_labels)
     keys = {label_config(arm) for arm in arms if ARMS[arm][0]}
-    # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
-    pools = {key: dataset(dataclasses.replace(cfg, **dict(key)), "pretrain", labels, workers) for key in keys}
+    # pre-training data per way of making the labels (LABEL_FREE: every pre-training target); their images show
+    # cfg.history_frames past keyframes
+    pools = {key: dataset(dataclasses.replace(cfg, **dict(key)), "pretrain", LABEL_FREE, workers) for key in keys}
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
     motion = ev["motion"]
-    held = np.repeat(motion[:, :1], motion.shape[1], 1)  # the vehicles now, held still
     rows = {("motion", None, ORACLE): motion_metrics(moved_vehicles(motion), motion)}
-    rows["motion", None, STATIC] = motion_metrics(held, motion)
+    rows["motion", None, STATIC] = motion_metrics(motion[:, :1].repeat(motion.shape[1], 1), motion)  # held still
     states = {}
     models = {}
     for arm in arms:  # pre-training, each objective in turn, for the same total number of steps
@@ -2779,7 +2770,7 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
             steps = cfg.pretrain_steps // len(objectives)
             model, loss = pretrain(c, pool, device, steps, objective, states.get(arm), log_every)
             states[arm] = encoder_state(model)
-        if objectives[-1:] in (("3d",), ("4d",)):
+        if objectives and objectives[-1] in ("3d", "4d"):
             scores, _, thresholds = evaluate_pretraining(model, pool, ev, device, objectives[-1])
             own = "forecast" if "forecast" in scores else "held still"  # a 3D model has only its present held still
             scores[own].update(threshold=thresholds, loss=loss)
@@ -2793,7 +2784,10 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
         scores = []
         score = functools.partial(score_at, checkpoints, scores, ev, device, part)
         models[task], loss = finetune(c, part, task, states.get(arm), device, checkpoints[-1], log_every, score)
-        metrics = scores[0] if len(scores) == 1 else over_checkpoints(scores, checkpoints)
+        metrics = scores[0]
+        if len(scores) > 1:  # convergence: a list over the checkpoints per metric (those that are dicts left out)
+            metrics = {k: [s[k] for s in scores] for k, v in metrics.items() if not isinstance(v, dict)}
+            metrics["steps"] = checkpoints
         rows[task, fraction, arm] = dict(metrics, scenes=len(np.unique(part["scene"])), loss=loss)
     return rows, ev, models
 
@@ -2805,13 +2799,12 @@ def score_at(checkpoints, scores, data, device, fit_on, step, model):
         model.train()  # evaluate left it in eval mode
 
 
-def over_checkpoints(scores, checkpoints):
-    """The metrics of several checkpoints as one dict of lists (metrics that are dicts left out), with the steps."""
-    lists = {k: [s[k] for s in scores] for k, v in scores[0].items() if not isinstance(v, dict)}
-    return dict(lists, steps=checkpoints)
+def write_text(path, text):
+    """Write text to the file at path, whole or not at all."""
+    write_atomic(path, lambda p: open(p, "w").write(text))
 
 
-def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
+def run_experiment(name, cfg: Config, seeds, out, device, workers):
     """An experiment (or the demo) over `seeds` seeds: prints the tables and the claims, writes results.json and
     figures."""
     start = time.time()
@@ -2824,10 +2817,10 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
     for s in range(seeds):
         c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=steps)
         print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
-        rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
+        rows, ev, models = run_seed(name, c, device, workers, 25 if demo else 0)  # log every 25 steps in the demo
         runs.append(rows)
     summary = summarize(runs)
-    claims = [c for c in experiment_claims(name, cfg) if c[0][:3] in runs[0] and c[1][:3] in runs[0]]  # semantic?
+    claims = [c for c in experiment_claims(name, cfg) if all(e[:3] in runs[0] for e in c[:2])]  # semantic?
     claims = judge(claims, runs, cfg)
     print_results(summary, seeds, cfg)
     print_claims(claims)
@@ -2846,7 +2839,7 @@ def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
         claims=claims,
         runs=[records(rows) for rows in runs],
     )
-    write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
+    write_text(os.path.join(folder, "results.json"), json.dumps(res, indent=1))
     print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
 
@@ -2919,8 +2912,7 @@ def judge(claims, runs, cfg: Config):
         metric, k = a[3:]
         values = np.array([[rows[e[:3]][metric] for rows in runs] for e in (a, b)], float)  # (2, seeds, ...)
         values = values if k is None else values[..., k]  # (2, seeds)
-        sign = -1 if metric in LOWER_IS_BETTER else 1
-        d = sign * (values[0] - values[1])  # > 0 where a is better
+        d = (values[0] - values[1]) * (-1 if metric in TP_ERRORS else 1)  # > 0 where a is better (errors: lower)
         diff = float(d.mean())
         se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
         if se is None:
@@ -2952,11 +2944,12 @@ VERDICT_WORDS = dict(
 def verdict_text(claim):
     """A claim's paired difference (over seeds with its s.e. and d / s.e.) and its outcome in words."""
     d = claim["diff"]
+    se = claim["se"]
     words = VERDICT_WORDS[claim["verdict"]].format(claim["arm"])
-    if claim["se"] is None:
+    if se is None:
         return f"{d:+.3f}: {words}"
-    ratio = d / claim["se"] if claim["se"] else math.inf
-    return f"{d:+.3f} ± {claim['se']:.3f}, {ratio:+.2f} s.e., {claim['seeds']} seeds: {words}"
+    ratio = d / se if se else math.inf
+    return f"{d:+.3f} ± {se:.3f}, {ratio:+.2f} s.e., {claim['seeds']} seeds: {words}"
 
 
 def claim_line(claim):
@@ -2965,6 +2958,7 @@ def claim_line(claim):
 
 
 def print_claims(claims):
+    """The claims, one line each, after a note when one seed can give no verdicts."""
     print()
     if claims and claims[0]["se"] is None:
         print("  One seed, so no verdicts: each line says which is ahead; the experiments decide over seeds.")
@@ -2976,7 +2970,7 @@ def value_text(mean, std, seeds):
     """A mean, with its std over the seeds when there are several; "—" for none (nan)."""
     if math.isnan(mean):
         return "—"
-    return f"{mean:.3f}" + (f"±{std:.3f}" if seeds > 1 else "")
+    return f"{mean:.3f}±{std:.3f}" if seeds > 1 else f"{mean:.3f}"
 
 
 def print_table(header, rows, seeds):
@@ -3076,12 +3070,22 @@ def markdown_row(cells):
 def results_table(folders):
     """The results document, markdown, from FOLDER/*/results.json of every folder: the headline claims judged over
     the seeds of every file together, then each experiment's claims judged at each file's seeds and pooled."""
-    judged = {}  # experiment -> {command: its claims judged, and "pooled": over the seeds of every file}
+    pooled = {}  # experiment -> its claims judged over the seeds of every file
+    sections = []  # the lines of each experiment's section
     for name, sets in load_runs(folders).items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
-        judged[name] = {command: judge(claims, runs, cfg) for command, _, runs in sets}
-        judged[name]["pooled"] = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
+        by_set = {command: judge(claims, runs, cfg) for command, _, runs in sets}
+        pooled[name] = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
+        sections += ["", f"## `{name}`", ""] + [f"- set {i}: `python uniworld.py {s}`" for i, s in enumerate(by_set, 1)]
+        header = ["claim", "the paper"] + [f"set {i}" for i in range(1, len(by_set) + 1)] + ["pooled"]
+        sections += ["", markdown_row(header), markdown_row(["---"] * len(header))]
+        paper = None
+        for judged in zip(*by_set.values(), pooled[name]):  # a claim, judged at each set's seeds and pooled
+            c = judged[-1]
+            shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
+            paper = c["paper"]
+            sections.append(markdown_row([c["claim"], shown] + [verdict_text(j) for j in judged]))
     command = f"python uniworld.py --table {' '.join(folders)} --write FILE"
     lines = [
         "# Results",
@@ -3096,20 +3100,10 @@ def results_table(folders):
         markdown_row(["---"] * 4),
     ]
     for name, text in HEADLINES:
-        for c in judged.get(name, {}).get("pooled", []):
+        for c in pooled.get(name, []):
             if c["claim"] == text:
                 lines.append(markdown_row([text, c["paper"] or "—", f"{c['a']:.3f} vs {c['b']:.3f}", verdict_text(c)]))
-    for name, by_set in judged.items():
-        sets = list(by_set)[:-1]  # the commands; "pooled" is last
-        lines += ["", f"## `{name}`", ""] + [f"- set {i}: `python uniworld.py {s}`" for i, s in enumerate(sets, 1)]
-        header = ["claim", "the paper"] + [f"set {i}" for i in range(1, len(sets) + 1)] + ["pooled"]
-        lines += ["", markdown_row(header), markdown_row(["---"] * len(header))]
-        paper = None
-        for i, c in enumerate(by_set["pooled"]):
-            shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
-            paper = c["paper"]
-            lines.append(markdown_row([c["claim"], shown] + [verdict_text(by[i]) for by in by_set.values()]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + sections) + "\n"
 
 
 def demo_figures(cfg: Config, rows, ev, models, folder, device):
@@ -3117,11 +3111,13 @@ def demo_figures(cfg: Config, rows, ev, models, folder, device):
     save_checkpoint(models["occupancy"], cfg, os.path.join(folder, "uniworld_pretrained.pt"))
     first = {k: v[:1] for k, v in ev.items()}
     pre = rows["occupancy", None, P4]
-    prob = torch.sigmoid(predict(models["occupancy"], first, device)).numpy()[0]
+    prob = predict(models["occupancy"], first, device).sigmoid().numpy()[0]
     save_figure(plot_cameras(ev["images"][0, -1], cfg), folder, "cameras.png")
     save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"]), folder, "occupancy.png")
-    losses = {"pre-training": {P4: pre["loss"]}}
-    losses.update({t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS})
+    losses = {
+        "pre-training": {P4: pre["loss"]},
+        **{t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS},
+    }
     save_figure(plot_losses(losses), folder, "losses.png")
     detections = decode_boxes(predict(models["detection"], first, device), cfg)[0]
     semantic = ev["semantic"][0] if "semantic" in ev else np.zeros(cfg.grid_shape, np.int8)  # nuScenes, no lidarseg
@@ -3149,11 +3145,18 @@ def plot_experiment(name, summary, seeds, cfg: Config):
                 ax.errorbar(steps, mean, std, marker="o", capsize=3, label=names[i], **style)
             else:
                 hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
-                bar = dict(yerr=np.ravel(std)[-1], capsize=3, color=style["color"], hatch=hatch, edgecolor="k", lw=0.5)
-                ax.bar(i, np.ravel(mean)[-1], **bar)
+                ax.bar(
+                    i,
+                    np.ravel(mean)[-1],
+                    yerr=np.ravel(std)[-1],
+                    capsize=3,
+                    color=style["color"],
+                    hatch=hatch,
+                    edgecolor="k",
+                    lw=0.5,
+                )
         if steps:
-            ax.set(xlabel="fine-tuning steps", xscale="log")
-            ax.set_xticks(steps, [f"{s:.0f}" for s in steps])
+            ax.set(xlabel="fine-tuning steps", xscale="log", xticks=steps, xticklabels=[f"{s:.0f}" for s in steps])
             ax.minorticks_off()
             ax.legend(fontsize=8)
         else:
@@ -3227,8 +3230,9 @@ def main(argv=None):
     if (args.seeds is not None and args.seeds < 1) or args.workers < 0:
         parser.error("--seeds must be >= 1 and --workers >= 0")
     kind = args.device.split(":")[0]
-    if kind not in ("cpu", "cuda") or kind == "cuda" and not torch.cuda.is_available():
-        here = "a" if torch.cuda.is_available() else "no"
+    cuda = torch.cuda.is_available()
+    if kind not in ("cpu", "cuda") or kind == "cuda" and not cuda:
+        here = "a" if cuda else "no"
         parser.error(f"--device {args.device}: uniworld runs on cpu or cuda ({here} CUDA device here); use cpu or cuda")
     if args.demo or args.experiment:
         name = "demo" if args.demo else args.experiment
@@ -3246,7 +3250,7 @@ def main(argv=None):
     elif args.table:
         text = results_table(args.table)
         if args.write:
-            write_atomic(args.write, lambda p: open(p, "w").write(text))
+            write_text(args.write, text)
             print(f"wrote {args.write}")
         else:
             print(text, end="")
