@@ -2128,11 +2128,11 @@ def encoder_state(model):
 
 
 @torch.no_grad()
-def predict(model, data, device="cpu", batch_size=8):
-    """Model outputs for every sample of `data`, concatenated on the CPU."""
+def predict(model, data, device="cpu"):
+    """Model outputs for every sample of `data`, in batches of 8, concatenated on the CPU."""
     model.to(device).eval()
-    starts = range(0, len(data["images"]), batch_size)
-    return torch.cat([model(to_device(data, slice(i, i + batch_size), device)).cpu() for i in starts])
+    starts = range(0, len(data["images"]), 8)
+    return torch.cat([model(to_device(data, slice(i, i + 8), device)).cpu() for i in starts])
 
 
 def iou(pred, target, mask=None):
@@ -2200,26 +2200,31 @@ def match_boxes(preds, gts, threshold):
     return np.array(tp, bool), np.array(scores, float), pairs
 
 
-def average_precision(tp, num_gt, min_recall=0.1, min_precision=0.1):
-    """nuScenes AP: precision interpolated at recalls 0, 0.01, ..., 1 (0 past
-    the largest recall), the part above min_recall and min_precision averaged
-    and rescaled so that a perfect detector scores 1."""
+RECALLS = np.linspace(0, 1, 101)  # the recall points nuScenes reads AP and the TP errors at
+FIRST_RECALL = 11  # nuScenes' min_recall, 0.1: AP and the TP errors count the points above it, RECALLS[11:]
+MIN_PRECISION = 0.1  # nuScenes' min_precision
+
+
+def average_precision(tp, num_gt):
+    """nuScenes AP: precision interpolated at RECALLS (0 past the largest
+    recall), the part above min_recall and MIN_PRECISION averaged and rescaled
+    so that a perfect detector scores 1."""
     if num_gt == 0 or not tp.any():
         return 0.0
     ctp, cfp = tp.cumsum(), np.cumsum(~tp)
-    prec = np.interp(np.linspace(0, 1, 101), ctp / num_gt, ctp / (ctp + cfp), right=0)
-    prec = np.clip(prec[round(100 * min_recall) + 1 :] - min_precision, 0, None)
-    return float(prec.mean() / (1 - min_precision))
+    prec = np.interp(RECALLS, ctp / num_gt, ctp / (ctp + cfp), right=0)
+    prec = np.clip(prec[FIRST_RECALL:] - MIN_PRECISION, 0, None)
+    return float(prec.mean() / (1 - MIN_PRECISION))
 
 
 TP_ERRORS = ("mATE", "mASE", "mAOE", "mAVE")  # errors, lower is better: mAVE is the velocity error in m/s
 
 
-def tp_errors(tp, scores, pairs, num_gt, min_recall=0.1):
+def tp_errors(tp, scores, pairs, num_gt):
     """nuScenes' TP errors (`accumulate` + `calc_tp`): each error's running mean
-    over the TPs in score order, read off at the 101 recall points through the
-    score reached there, and averaged over the recalls above min_recall up to
-    the largest one reached; 1 where that range is empty."""
+    over the TPs in score order, read off at the 101 RECALLS through the score
+    reached there, and averaged over the recalls above min_recall (from
+    FIRST_RECALL) up to the largest one reached; 1 where that range is empty."""
     if num_gt == 0 or not tp.any():
         return dict.fromkeys(TP_ERRORS, 1.0)
     p, g = map(np.array, zip(*pairs))  # (TP, 10) predictions, (TP, 9) ground truths
@@ -2230,16 +2235,15 @@ def tp_errors(tp, scores, pairs, num_gt, min_recall=0.1):
     scale = 1 - inter / (size_p.prod(1) + size_g.prod(1) - inter)
     orientation = abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi)
     velocity = np.hypot(d[:, 7], d[:, 8])
-    conf = np.interp(np.linspace(0, 1, 101), tp.cumsum() / num_gt, scores, right=0)  # score at each recall
-    first = round(100 * min_recall) + 1
+    conf = np.interp(RECALLS, tp.cumsum() / num_gt, scores, right=0)  # score at each recall
     last = max(conf.nonzero()[0], default=0)
-    if last < first:
+    if last < FIRST_RECALL:
         return dict.fromkeys(TP_ERRORS, 1.0)
     out = {}
     for name, e in zip(TP_ERRORS, (translation, scale, orientation, velocity)):
         running = e.cumsum() / np.arange(1, len(e) + 1)
         at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
-        out[name] = float(at_recall[first : last + 1].mean())
+        out[name] = float(at_recall[FIRST_RECALL : last + 1].mean())
     return out
 
 
@@ -2318,10 +2322,10 @@ def best_threshold(prob, target):
     return float(max(THRESHOLDS, key=lambda th: iou(prob > th, target)))
 
 
-def fit_thresholds(model, data, device, samples=32):
-    """Per horizon, the probability threshold with the best IoU on (a slice of)
-    the *training* data; held-out scenes never choose it."""
-    part = {k: v[:samples] for k, v in data.items()}
+def fit_thresholds(model, data, device):
+    """Per horizon, the probability threshold with the best IoU on the first 32
+    samples of the *training* data; held-out scenes never choose it."""
+    part = {k: v[:32] for k, v in data.items()}
     prob = predict(model, part, device).sigmoid().numpy()
     return [best_threshold(prob[:, k], part["occupancy"][:, k]) for k in range(prob.shape[1])]
 
@@ -2337,7 +2341,7 @@ def cell_geometry(cfg: Config):
     """What moved_present and motion_slope measure boxes against: the cells' centres (H, W, 2) in x and y, m; half
     a cell's diagonal, m, by which a box is widened to reach every cell it touches; and the smear of the fused
     keyframes, s: the fused target spreads a car over +-smear."""
-    cells = voxel_centers(cfg)[0, :, :, :2]
+    cells = voxel_centers(cfg)[0, ..., :2]
     grow = math.hypot(*cfg.voxel_size[:2]) / 2
     smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
     return cells, grow, smear
@@ -2372,9 +2376,9 @@ def moved_present(data, cfg: Config):
         for box in boxes:
             loc = rotate_yaw(cells - box[:2], -box[6])  # (H, W, 2) in the box's own axes
             stretch = math.hypot(box[7], box[8]) * smear  # m, at its front and at its back
-            regions.append((abs(loc[..., 0]) <= box[3] / 2 + grow + stretch) & (abs(loc[..., 1]) <= box[4] / 2 + grow))
-        for region in regions:  # every moving vehicle leaves its place first, then each arrives at its next
-            out[s, 1:, above:] &= ~region
+            region = (abs(loc[..., 0]) <= box[3] / 2 + grow + stretch) & (abs(loc[..., 1]) <= box[4] / 2 + grow)
+            out[s, 1:, above:] &= ~region  # every moving vehicle leaves its place first, then each arrives at its next
+            regions.append(region)
         for box, region in zip(boxes, regions):
             content = present[s, above:] & region  # (D - above, H, W)
             for k in range(1, T):
@@ -2412,14 +2416,11 @@ def motion_slope(occupancy, data, cfg: Config):
                     start = (now * along).sum() / now.sum()
                     end = (then * along).sum() / then.sum()
                     pairs[k].append((speed * t, end - start))
-    return [least_squares_slope(np.array(p).reshape(-1, 2)) for p in pairs]
-
-
-def least_squares_slope(xy):
-    """The slope of the least-squares line through points (P, 2), nan without two distinct x."""
-    if len(np.unique(xy[:, 0])) < 2:
-        return float("nan")
-    return float(np.polyfit(xy[:, 0], xy[:, 1], 1)[0])
+    slopes = []  # per horizon, of the least-squares line through its pairs; nan without two distinct true ones
+    for p in pairs:
+        xy = np.array(p).reshape(-1, 2)  # (P, 2): true, forecast
+        slopes.append(float(np.polyfit(*xy.T, 1)[0]) if len(np.unique(xy[:, 0])) > 1 else math.nan)
+    return slopes
 
 
 def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
@@ -2466,11 +2467,11 @@ def moved_vehicles(ids):
     return np.stack([np.where(np.isin(seq, seq[0][seq[0] > 0]), seq, 0) for seq in ids])
 
 
-def fit_motion_thresholds(model, data, device, samples=32):
-    """For decode_motion, on (a slice of) the model's own *fine-tuning* scenes: the vehicle probability threshold
-    with the best IoU, then the centre score threshold with the best VPQ. After a short fine-tuning the
+def fit_motion_thresholds(model, data, device):
+    """For decode_motion, on the first 32 samples of the model's own *fine-tuning* scenes: the vehicle probability
+    threshold with the best IoU, then the centre score threshold with the best VPQ. After a short fine-tuning the
     probabilities are still low; FIERY's fixed 0.5 would find no vehicle at all."""
-    part = {k: v[:samples] for k, v in data.items()}
+    part = {k: v[:32] for k, v in data.items()}
     out = predict(model, part, device)
     ids = part["motion"]  # (S, T, H, W)
     prob = out[:, : ids.shape[1]].sigmoid().numpy()
@@ -3048,13 +3049,13 @@ def load_runs(folders):
     """{experiment: [(the command that made it, Config, runs)]} from every FOLDER/*/results.json, one entry per
     file (a set of seeds); runs: one table per seed."""
     found = {}
-    defaults = json.loads(json.dumps(dataclasses.asdict(Config())))  # tuples as lists, as in the files
+    default = Config()
     for path in sorted(p for folder in folders for p in glob.glob(os.path.join(folder, "*", "results.json"))):
         res = json.load(open(path))
         config = res["config"]
         cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
         runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
-        changed = [k for k in config if k != "seed" and config[k] != defaults[k]]
+        changed = [k for k in FIELDS if k != "seed" and getattr(cfg, k) != getattr(default, k)]
         settings = " ".join(f"{k}={json.dumps(config[k], separators=(',', ':'))}" for k in changed)
         command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']}"
         command += f" --set {settings}" * bool(changed)
