@@ -301,6 +301,7 @@ def make_scene(cfg: Config, seed):
     t0 = -4 * cfg.keyframe_dt
     t1 = (cfg.keyframes_per_scene + cfg.future_frames + 2) * cfg.keyframe_dt
     for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
+        facing = (side > 0) * math.pi  # the yaw of a car to the road: cars face their traffic (right-hand traffic)
         parking = rng.random() < 0.6
         road_edge.append(lanes * width + parking * PARKING_WIDTH)
         sidewalk_edge.append(road_edge[-1] + rng.uniform(2.0, 4.0))
@@ -315,7 +316,7 @@ def make_scene(cfg: Config, seed):
             s += length + rng.uniform(0.5, 5)
         for s in np.arange(start, end, CAR_SIZE[0] + 3.5) + rng.uniform(0, 3):  # parked cars face their traffic
             if parking and rng.random() < 0.6:
-                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, yaw=(side > 0) * math.pi)
+                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, facing)
         s = start + rng.uniform(0, 10)
         while s < end:  # trees on the sidewalk: a trunk box and a crown sphere
             l = side * (road_edge[-1] + (sidewalk_edge[-1] - road_edge[-1]) * rng.uniform(0.5, 0.85))
@@ -328,37 +329,42 @@ def make_scene(cfg: Config, seed):
             ego = side < 0 and i == ego_index
             anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), draw_speed(direction))
             if not ego:
-                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, anchor[1])
+                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, facing, anchor[1])
             for step in (1, -1):
                 s, v = anchor
                 while start < s < end:
                     v_next = draw_speed(direction)
-                    rear, front = (v, v_next) if step > 0 else (v_next, v)  # the gap s_front - s_rear shrinks by
-                    closing = max((rear - front) * t1, (rear - front) * t0)  # at most this much within [t0, t1]
+                    shrink = step * (v - v_next)  # how fast the gap s_front - s_rear shrinks: v_rear - v_front
+                    closing = max(shrink * t1, shrink * t0)  # the most it shrinks by within [t0, t1]
                     s = s + step * (CAR_SIZE[0] + CAR_GAP + closing + rng.exponential(8.0))
                     v = v_next
                     if start < s < end:
-                        add(s, l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, v)
-    b = np.array(boxes, float)
-    t = np.array(trees)
-    s, l = b[:, 0], b[:, 1]
+                        add(s, l, CAR_SIZE, paint(), VEHICLE, facing, v)
+    b = np.array(boxes, float)  # (J, 11), the columns of `boxes`
+    t = np.array(trees)  # (Q, 3)
     size = b[:, 2:5]
-    yaw_to_road = b[:, 5]
-    speed = b[:, 6]
-    color = b[:, 7:10]
-    cls = b[:, 10]
     yaw = rng.uniform(-math.pi, math.pi)  # where the street lies in the world
     origin = rng.uniform(-100, 100, 2)
-    centre = np.column_stack([origin + rotate_yaw(np.stack([s, l], -1), yaw), size[:, 2] / 2])  # on the ground
-    velocity = rotate_yaw(np.stack([speed, np.zeros_like(speed)], -1), yaw)
-    boxes = dict(box_center=centre, box_half=size / 2, box_yaw=yaw + yaw_to_road, box_velocity=velocity)
-    boxes.update(box_color=np.clip(color, 0, 1), box_class=cls.astype(int))
-    crowns = dict(sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]))
-    crowns.update(sphere_radius=t[:, 2], sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)))
-    weave = (rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi))
-    ego = dict(ego_speed=ego_speed, ego_lane=-(ego_index + 0.5) * width, weave=weave)
-    street = dict(lanes=int(lanes), lane_width=width, road_edge=tuple(road_edge), sidewalk_edge=tuple(sidewalk_edge))
-    return Scene(road_origin=origin, road_yaw=yaw, **boxes, **crowns, **ego, **street)
+    return Scene(  # the keywords in the order of the fields, which is also the order of the random draws
+        road_origin=origin,
+        road_yaw=yaw,
+        box_center=np.column_stack([origin + rotate_yaw(b[:, :2], yaw), size[:, 2] / 2]),  # on the ground
+        box_half=size / 2,
+        box_yaw=yaw + b[:, 5],  # + the yaw to the road
+        box_velocity=rotate_yaw(np.column_stack([b[:, 6], np.zeros(len(b))]), yaw),  # from the speed along s
+        box_color=np.clip(b[:, 7:10], 0, 1),
+        box_class=b[:, 10].astype(int),
+        sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]),
+        sphere_radius=t[:, 2],
+        sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)),
+        ego_speed=ego_speed,
+        ego_lane=-(ego_index + 0.5) * width,
+        weave=(rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi)),
+        lanes=int(lanes),
+        lane_width=width,
+        road_edge=tuple(road_edge),
+        sidewalk_edge=tuple(sidewalk_edge),
+    )
 
 
 def ego_pose(scene: Scene, t):
