@@ -433,15 +433,15 @@ def cast_rays(scene: Scene, t, origin, dirs):
     R = len(dirs)
     with np.errstate(divide="ignore", invalid="ignore"):
         ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)  # the plane z = 0
-    hit = dict(s=ground, cls=np.zeros(R, int), normal=np.tile([0.0, 0.0, 1.0], (R, 1)), color=np.zeros((R, 3)))
-    hit["box"] = np.full(R, -1)
+    normal = np.tile([0.0, 0.0, 1.0], (R, 1))
+    hit = dict(s=ground, cls=np.zeros(R, int), normal=normal, color=np.zeros((R, 3)), box=np.full(R, -1))
     _hit_boxes(scene, t, origin, dirs, hit)
     _hit_spheres(scene, origin, dirs, hit)
     on_ground = np.isfinite(hit["s"]) & (hit["cls"] == 0)
     p = origin + hit["s"][on_ground, None] * dirs[on_ground]
     hit["cls"][on_ground] = ground_class(scene, p[:, :2])
     hit["color"][on_ground] = _ground_texture(scene, p[:, :2], hit["cls"][on_ground])
-    return hit["s"], hit["cls"], hit["normal"], hit["color"], hit["box"]
+    return tuple(hit.values())  # s, cls, normal, color, box
 
 
 def _hit_boxes(scene: Scene, t, origin, dirs, hit):
@@ -463,7 +463,7 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     s_in, s_out = enter.max(0), np.maximum(s1, s2).min(0)  # (R, J'): where the ray enters and leaves the box
     s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
     k = s_in.argmin(1)  # the nearest box of every ray
-    s = s_in[np.arange(len(dirs)), k]
+    s = s_in.min(1)
     r = np.nonzero(s < hit["s"])[0]  # the rays whose nearest hit so far is this box
     k = k[r]
     d_hit = d_loc[:, r, k].T  # (R', 3) local directions
@@ -492,7 +492,7 @@ def _hit_spheres(scene: Scene, origin, dirs, hit):
     s = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
     s = np.where(s > 0, s, np.inf)
     k = s.argmin(1)
-    s = s[np.arange(len(dirs)), k]
+    s = s.min(1)
     r = s < hit["s"]
     p = origin + s[r, None] * dirs[r]
     hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
@@ -537,18 +537,19 @@ def camera_rig(cfg: Config):
 
     Returns intrinsics (N, 3, 3), cam2ego (N, 4, 4) and the names (N,).
     """
-    rig = [  # name, x, y, z in the ego frame (m), yaw (deg), horizontal fov (deg)
-        ("front", 1.5, 0.0, 1.5, 0.0, cfg.camera_fov),
-        ("front_right", 1.3, -0.5, 1.5, -55.0, cfg.camera_fov),
-        ("front_left", 1.3, 0.5, 1.5, 55.0, cfg.camera_fov),
-        ("back", -1.0, 0.0, 1.5, 180.0, cfg.back_camera_fov),
-        ("back_left", -0.6, 0.5, 1.5, 110.0, cfg.camera_fov),
-        ("back_right", -0.6, -0.5, 1.5, -110.0, cfg.camera_fov),
+    rig = [  # name, x, y, z in the ego frame (m), yaw (deg)
+        ("front", 1.5, 0.0, 1.5, 0.0),
+        ("front_right", 1.3, -0.5, 1.5, -55.0),
+        ("front_left", 1.3, 0.5, 1.5, 55.0),
+        ("back", -1.0, 0.0, 1.5, 180.0),
+        ("back_left", -0.6, 0.5, 1.5, 110.0),
+        ("back_right", -0.6, -0.5, 1.5, -110.0),
     ]
     hgt, wid = cfg.image_size
     intrinsics = np.zeros((6, 3, 3))
     cam2ego = np.tile(np.eye(4), (6, 1, 1))
-    for i, (_, x, y, z, yaw, fov) in enumerate(rig):
+    for i, (name, x, y, z, yaw) in enumerate(rig):
+        fov = cfg.back_camera_fov if name == "back" else cfg.camera_fov  # horizontal, degrees
         f = (wid / 2) / math.tan(math.radians(fov) / 2)  # the image spans u in [-0.5, wid - 0.5]
         intrinsics[i] = [[f, 0, (wid - 1) / 2], [0, f, (hgt - 1) / 2], [0, 0, 1]]
         c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
@@ -578,7 +579,7 @@ def lidar_cast(scene: Scene, t, cfg: Config):
     ground and tree crowns)."""
     pose = ego_pose(scene, t)
     d_ego = lidar_dirs(cfg)
-    origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
+    origin = transform(pose, [0, 0, LIDAR_HEIGHT])
     dist = np.empty(len(d_ego))
     cls = np.empty(len(d_ego), int)
     box = np.empty(len(d_ego), int)
@@ -620,19 +621,24 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
     images = []
     depth = []
-    for i in range(len(intrinsics)):
-        cam2world = pose @ cam2ego[i]
-        d = (pix @ np.linalg.inv(intrinsics[i]).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
+    for intr, c2e in zip(intrinsics, cam2ego):
+        cam2world = pose @ c2e
+        d = (pix @ np.linalg.inv(intr).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
         z, _, normal, color, _ = cast_rays(scene, t, cam2world[:3, 3], d)
         length = np.linalg.norm(d, axis=1)  # metres per unit of depth along each ray
         light = 0.45 + 0.55 * np.clip(normal @ SUN, 0, 1)
-        fog = np.exp(-np.where(np.isfinite(z), z * length, np.inf) / 60.0)[:, None]
+        fog = np.exp(-z * length / 60.0)[:, None]  # 0 where nothing is hit (z = inf): all sky there
         sky = SKY * (1.0 - 0.25 * np.clip(-d[:, 2:3] / length[:, None], -1, 1))
-        rgb = np.where(np.isfinite(z)[:, None], (color * light[:, None]) * fog + sky * (1 - fog), sky)
+        rgb = (color * light[:, None]) * fog + sky * (1 - fog)
         images.append(rgb.reshape(hgt, wid, 3).transpose(2, 0, 1))
         depth.append(z.reshape(hgt, wid))
-    frame = dict(intrinsics=intrinsics.astype(np.float32), cam2ego=cam2ego.astype(np.float32), ego2world=pose)
-    frame.update(images=np.clip(np.stack(images), 0, 1).astype(np.float32), depth=np.stack(depth).astype(np.float32))
+    frame = dict(
+        intrinsics=intrinsics.astype(np.float32),
+        cam2ego=cam2ego.astype(np.float32),
+        ego2world=pose,
+        images=np.clip(np.stack(images), 0, 1).astype(np.float32),
+        depth=np.stack(depth).astype(np.float32),
+    )
     if lidar:
         points, frame["lidar_labels"], _ = lidar_sweep(scene, t, cfg)
         frame["lidar"] = points.astype(np.float32)
