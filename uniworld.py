@@ -656,17 +656,6 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
 # standing in for human annotation.
 
 
-def cached_sweep(scene: Scene, sweep, cfg: Config, cache):
-    """LiDAR sweep number `sweep` (at t = sweep * keyframe_dt / (sweeps_between + 1)), cast once per cache: its
-    returns in the world frame, their class ids and box indices."""
-    if sweep not in cache:
-        t = sweep * cfg.keyframe_dt / (cfg.sweeps_between + 1)
-        points, cls, box = lidar_sweep(scene, t, cfg)
-        pose = ego_pose(scene, t)
-        cache[sweep] = (transform(pose, points), cls, box)  # ego(t) -> world
-    return cache[sweep]
-
-
 def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, cache=None, with_labels=False):
     """LiDAR of `num_keyframes` keyframes centred on keyframe kf, plus the sweeps
     between them, in the ego frame of keyframe `ego_kf` (default kf). With
@@ -687,7 +676,10 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     labels = []
     for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
         t = sweep * cfg.keyframe_dt / per
-        world, c, box = cached_sweep(scene, sweep, cfg, cache)
+        if sweep not in cache:  # cast once per cache: the returns in the world frame, their class ids and boxes
+            returns, c, box = lidar_sweep(scene, t, cfg)
+            cache[sweep] = (transform(ego_pose(scene, t), returns), c, box)  # ego(t) -> world
+        world, c, box = cache[sweep]
         if cfg.move_cars:  # the velocity of the box each point is on (0 for static ones and for the ground)
             v = np.where(box[:, None] >= 0, scene.box_velocity[box], 0.0)
             world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
@@ -720,8 +712,9 @@ def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
     """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes kf, kf+1,
     ..., kf+F, every one in the ego frame of keyframe kf."""
     cache = {} if cache is None else cache
-    frames = [fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache) for k in range(1 + cfg.future_frames)]
-    return np.stack([voxelize(points, cfg) for points in frames])
+    return np.stack(
+        [voxelize(fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache), cfg) for k in range(1 + cfg.future_frames)]
+    )
 
 
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
@@ -729,11 +722,8 @@ MOVING_MARGIN = 2  # voxels of free space around moving objects counted by movin
 
 def voxel_centers(cfg: Config):
     """Ego-frame centre of every voxel, (D, H, W, 3) as (x, y, z)."""
-    D, H, W = cfg.grid_shape
-    lo = np.array(cfg.pc_range[:3])
-    size = np.array(cfg.voxel_size)
-    iz, iy, ix = np.meshgrid(np.arange(D), np.arange(H), np.arange(W), indexing="ij")
-    return lo + (np.stack([ix, iy, iz], -1) + 0.5) * size
+    index = np.stack(np.indices(cfg.grid_shape)[::-1], -1)  # (D, H, W, 3): every voxel's (ix, iy, iz)
+    return np.add(cfg.pc_range[:3], (index + 0.5) * cfg.voxel_size)
 
 
 def box_ids(scene: Scene, t, points, keep):
@@ -778,7 +768,8 @@ def label_grid(scene: Scene, t, ego2world, cfg: Config, moving_only=False):
 def semantic_targets(scene: Scene, kf, cfg: Config):
     """Dense semantic occupancy (D, H, W) of keyframe kf, class ids in the ego
     frame: the "human annotation" a labelled dataset would provide."""
-    return label_grid(scene, kf * cfg.keyframe_dt, ego_pose(scene, kf * cfg.keyframe_dt), cfg)
+    t = kf * cfg.keyframe_dt
+    return label_grid(scene, t, ego_pose(scene, t), cfg)
 
 
 def moving_masks(scene: Scene, kf, cfg: Config):
@@ -809,9 +800,9 @@ def vehicle_boxes(scene: Scene, kf, cfg: Config):
     """Vehicles whose centre lies in the grid at keyframe kf, in its ego frame:
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
-    pose = ego_pose(scene, kf * cfg.keyframe_dt)
-    world = (boxes_at(scene, kf * cfg.keyframe_dt), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
-    return ego_boxes(pose, *world, scene.box_class == VEHICLE, cfg)
+    t = kf * cfg.keyframe_dt
+    world = (boxes_at(scene, t), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
+    return ego_boxes(ego_pose(scene, t), *world, scene.box_class == VEHICLE, cfg)
 
 
 def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
@@ -819,8 +810,7 @@ def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
     centre lies in the grid, in the ego frame: (M, 9) as (x, y, z, length, width, height, yaw, vx, vy)."""
     world2ego = np.linalg.inv(ego2world)
     c = transform(world2ego, center)
-    x0, y0, _, x1, y1, _ = cfg.pc_range
-    keep = keep & (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)
+    keep = keep & np.all((c[:, :2] >= cfg.pc_range[:2]) & (c[:, :2] < cfg.pc_range[3:5]), axis=1)
     ego_yaw = math.atan2(ego2world[1, 0], ego2world[0, 0])
     yaw = (yaw[keep] - ego_yaw + math.pi) % (2 * math.pi) - math.pi
     vel = velocity[keep] @ world2ego[:2, :2].T
@@ -849,9 +839,8 @@ def depth_targets(points, intrinsics, cam2ego, cfg: Config):
     for n, (intr, c2e) in enumerate(zip(intrinsics, cam2ego)):
         p = (points - c2e[:3, 3]) @ c2e[:3, :3]  # (P, 3) in the camera frame: R^T (p - t)
         p = p[p[:, 2] > 1e-3]
-        u, v = (p @ intr.T)[:, :2].T / p[:, 2]
-        j = np.floor((u + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell of each pixel
-        i = np.floor((v + 0.5) / FEATURE_STRIDE).astype(int)
+        pixels = (p @ intr.T)[:, :2].T / p[:, 2]  # (2, P): (u, v) of each point
+        j, i = np.floor((pixels + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell (column, row) of each pixel
         inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
         np.minimum.at(out[n], i[inside] * w + j[inside], p[inside, 2])  # the nearest return of every cell
     bins = np.floor((out - d0) / step)
@@ -905,17 +894,23 @@ def scene_samples(cfg: Config, seed, labels=LABELS):
             return depth_targets(own_sweep, frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg)
         raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
 
-    out = {}
+    samples = []
     for kf in range(cfg.keyframes_per_scene):
+        now = frames[kf]
         images = np.stack([frames[kf - j]["images"] for j in range(h, -1, -1)])  # (1 + h, N, 3, Hi, Wi), oldest first
-        world2now = np.linalg.inv(frames[kf]["ego2world"])
+        world2now = np.linalg.inv(now["ego2world"])
         past2now = np.array([world2now @ frames[kf - j]["ego2world"] for j in range(h, 0, -1)]).reshape(h, 4, 4)
-        sample = dict(images=np.round(images * 255).astype(np.uint8), past2now=past2now.astype(np.float32))
-        sample.update(intrinsics=frames[kf]["intrinsics"], cam2ego=frames[kf]["cam2ego"], scene=seed, keyframe=kf)
-        sample.update({name: label(name, kf) for name in labels})
-        for k, v in sample.items():
-            out.setdefault(k, []).append(v)
-    return {k: np.stack(v) for k, v in out.items()}
+        sample = dict(
+            images=np.round(images * 255).astype(np.uint8),
+            past2now=past2now.astype(np.float32),
+            intrinsics=now["intrinsics"],
+            cam2ego=now["cam2ego"],
+            scene=seed,
+            keyframe=kf,
+            **{name: label(name, kf) for name in labels},
+        )
+        samples.append(sample)
+    return {k: np.stack([sample[k] for sample in samples]) for k in samples[0]}
 
 
 def pad_boxes(boxes):
@@ -974,10 +969,10 @@ def make_data_tiny(path, cfg=None):
     cfg = cfg or Config()
     data = build_dataset(cfg, TINY_SEEDS)
     frames = [render_frame(make_scene(cfg, int(s)), int(kf), cfg) for s, kf in zip(data["scene"], data["keyframe"])]
-    data.update({k: np.stack([f[k] for f in frames]) for k in ("depth", "ego2world")})
-    data.update({k: np.concatenate([f[k] for f in frames]) for k in ("lidar", "lidar_labels")})
-    data["depth"] = data["depth"].astype(np.float16)
-    data["lidar_labels"] = data["lidar_labels"].astype(np.int8)
+    data["depth"] = np.stack([f["depth"] for f in frames]).astype(np.float16)
+    data["ego2world"] = np.stack([f["ego2world"] for f in frames])
+    data["lidar"] = np.concatenate([f["lidar"] for f in frames])
+    data["lidar_labels"] = np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8)
     data["lidar_count"] = np.array([len(f["lidar"]) for f in frames])
     data["config"] = json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS})
     write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
