@@ -1496,7 +1496,7 @@ def frustum_points(cfg: Config, intrinsics, cam2ego):
     on pixel s*j, 1.5 pixels up and left of this; the features are learned,
     and LSS implementations differ on where a cell sits too.)
     """
-    if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape[-2:] != (4, 4) or intrinsics.shape[:-2] != cam2ego.shape[:-2]:
+    if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape != (*intrinsics.shape[:-2], 4, 4):
         got = f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
         raise ValueError(f"frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; {got}")
     s = FEATURE_STRIDE
@@ -1526,9 +1526,8 @@ def splat(features, points, cfg: Config):
         raise ValueError(f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; {got}")
     B, _, C = features.shape
     D, H, W = cfg.grid_shape
-    lo, size = (torch.tensor(x, device=points.device, dtype=points.dtype) for x in (cfg.pc_range[:3], cfg.voxel_size))
-    idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
-    inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
+    idx = torch.floor((points - points.new_tensor(cfg.pc_range[:3])) / points.new_tensor(cfg.voxel_size)).long()
+    inside = ((idx >= 0) & (idx < idx.new_tensor([W, H, D]))).all(-1)  # (B, P); idx is (B, P, 3) as (ix, iy, iz)
     cell = (torch.arange(B, device=points.device)[:, None] * H + idx[..., 1]) * W + idx[..., 0]  # (B, P) flat ids
     cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
     bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))  # (B*H*W+1, C)
@@ -1545,12 +1544,12 @@ def warp_bev(bev, past2now, cfg: Config):
     if bev.dim() != 4 or past2now.shape != (len(bev), 4, 4):
         shapes = f"{tuple(bev.shape)} and {tuple(past2now.shape)}"
         raise ValueError(f"warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); got {shapes}")
-    eye = torch.eye(4, dtype=past2now.dtype, device=past2now.device)
+    eye = torch.eye(4).to(past2now)
     R, t = past2now[:, :3, :3], past2now[:, :3, 3]
     if (R @ R.mT - eye[:3, :3]).abs().max() > 1e-4 or (past2now[:, 3] - eye[3]).abs().max() > 1e-6:
         raise ValueError("past2now must be rigid transforms: an orthonormal rotation, a translation, last row 0 0 0 1")
     x0, y0, _, x1, y1, _ = cfg.pc_range
-    p = torch.tensor(voxel_centers(cfg)[0, :, :, :2], dtype=bev.dtype, device=bev.device)  # (H, W, 2): cell centres
+    p = bev.new_tensor(voxel_centers(cfg)[0, :, :, :2])  # (H, W, 2): cell centres
     q = (p - t[:, None, None, :2].to(bev.dtype)) @ R[:, None, :2, :2].to(bev.dtype)  # (B, H, W, 2): R^T (p - t)
     grid = torch.stack([(q[..., 0] - x0) / (x1 - x0), (q[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1  # W indexes x, H y
     return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C, H, W)
@@ -1567,8 +1566,10 @@ def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     return splat(lifted.reshape(B, -1, C), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
 
 
-def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2):
-    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, 3, stride, dilation, dilation, bias=False)
+def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2, kernel=3):
+    """A convolution padded to keep the size (at stride 1), batch norm, ReLU."""
+    padding = dilation * (kernel // 2)
+    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False)
     return nn.Sequential(conv, (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out), nn.ReLU(inplace=True))
 
 
@@ -1581,8 +1582,13 @@ class ImageEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.image_channels
-        trunk = [conv_bn(3, c // 2, 2), conv_bn(c // 2, c, 2), conv_bn(c, c), conv_bn(c, c, dilation=2)]
-        self.trunk = nn.Sequential(*trunk, conv_bn(c, c, dilation=4))
+        self.trunk = nn.Sequential(
+            conv_bn(3, c // 2, 2),
+            conv_bn(c // 2, c, 2),
+            conv_bn(c, c),
+            conv_bn(c, c, dilation=2),
+            conv_bn(c, c, dilation=4),
+        )
         self.head = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1)
         self.num_bins = cfg.num_depth_bins
 
@@ -1600,12 +1606,11 @@ class BEVEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.bev_width
-        c_out = cfg.bev_channels
         self.inp = conv_bn((1 + cfg.history_frames) * cfg.context_channels + 2, c)  # every keyframe + (x, y)
         self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.up1 = conv_bn(2 * c, c)
-        self.up0 = nn.Sequential(nn.Conv2d(2 * c, c_out, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+        self.up0 = conv_bn(2 * c, cfg.bev_channels, kernel=1)
 
     def forward(self, x):
         x0 = self.inp(x)  # (B, c, H, W)
@@ -1650,8 +1655,9 @@ class Encoder(nn.Module):
         cfg = self.cfg
         h = cfg.history_frames
         B, frames = images.shape[:2]
-        shapes = dict(images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4))
-        shapes["past2now"] = (frames - 1, 4, 4)
+        shapes = dict(
+            images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4), past2now=(frames - 1, 4, 4)
+        )
         for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
             if tuple(x.shape) != (B, *shapes[name]):
                 expected = ", ".join(map(str, shapes[name]))
@@ -1733,7 +1739,7 @@ class UniWorld(nn.Module):
 
     def forward(self, batch):
         """batch: the INPUTS of a sample (see Encoder) -> the head's output."""
-        bev, _ = self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"])
+        bev, _ = self.encoder(*(batch[k] for k in INPUTS))
         return self.head(bev)
 
 
@@ -1823,7 +1829,7 @@ def heatmap_focal_loss(logits, heat):
 def detection_loss(out, boxes, cfg: Config):
     """Heatmap focal loss plus L1 on the regression at the centre cells; out (B, 11, H, W)."""
     heat, reg, mask = (torch.tensor(a, device=out.device) for a in detection_targets(boxes, cfg))
-    reg_loss = F.l1_loss(out[:, 1:].permute(0, 2, 3, 1)[mask], reg.permute(0, 2, 3, 1)[mask]) if mask.any() else 0.0
+    reg_loss = F.l1_loss(out[:, 1:].movedim(1, -1)[mask], reg.movedim(1, -1)[mask]) if mask.any() else 0.0
     return heatmap_focal_loss(out[:, 0], heat) + reg_loss
 
 
@@ -1842,9 +1848,9 @@ def motion_targets(ids):
     offset = np.zeros((B, T, 2, H, W), np.float32)
     for b in range(B):
         for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
-            cx, cy = xx[ids[b, 0] == i].mean(), yy[ids[b, 0] == i].mean()
-            heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
             at = ids[b] == i  # (T, H, W): its cells at every horizon
+            cx, cy = xx[at[0]].mean(), yy[at[0]].mean()
+            heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
             offset[b, :, 0] += np.where(at, cx - xx, 0)  # the instances are disjoint, so each cell gets one
             offset[b, :, 1] += np.where(at, cy - yy, 0)
             valid[b] |= at
@@ -1858,8 +1864,8 @@ def motion_loss(out, ids):
     occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
     pos = torch.tensor(2.0, device=out.device)
     seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
-    pred = out[:, T + 1 :].unflatten(1, (T, 2)).permute(0, 1, 3, 4, 2)  # (B, T, H, W, 2)
-    reg = F.l1_loss(pred[valid], offset.permute(0, 1, 3, 4, 2)[valid]) if valid.any() else 0.0
+    pred = out[:, T + 1 :].unflatten(1, (T, 2)).movedim(2, -1)  # (B, T, H, W, 2)
+    reg = F.l1_loss(pred[valid], offset.movedim(2, -1)[valid]) if valid.any() else 0.0
     return seg + heatmap_focal_loss(out[:, T], heat) + 0.1 * reg  # offsets of up to ~10 cells: 0.1 keeps them in scale
 
 
@@ -1889,19 +1895,20 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
     history = []
     start = time.time()
     order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size // n + 1)])  # shuffled epochs
-    for step in range(steps):
-        loss = loss_fn(model, data, np.sort(order[step * cfg.batch_size : (step + 1) * cfg.batch_size]))
+    batches = order[: steps * cfg.batch_size].reshape(steps, cfg.batch_size)
+    for step, idx in enumerate(batches, 1):
+        loss = loss_fn(model, data, np.sort(idx))
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         history.append(loss.item())
         if after_step:
-            after_step(step + 1, model)
-        if log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
+            after_step(step, model)
+        if log_every and (step % log_every == 0 or step == steps):
             loss_avg = np.mean(history[-log_every:])
             seconds = time.time() - start
-            print(f"  {name} step {step + 1:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
+            print(f"  {name} step {step:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
     return history
 
 
@@ -1928,7 +1935,6 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
         raise ValueError(f"objective = {objective!r}: choose one of {OBJECTIVES}")
     torch.manual_seed(cfg.seed)  # weight init; scenes and batches draw from their own generators, seeded by cfg.seed
     model = UniWorld(cfg)
-    device = torch.device(device)
     T = 1 if objective == "3d" else 1 + cfg.future_frames  # volumes supervised
     if init is not None:
         load_state(model.encoder, init, "encoder")
@@ -1942,8 +1948,7 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
         if objective == "depth":  # the current keyframe's images, each on its own
             logits = model.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
             return depth_loss(logits, batch["lidar_depth"].flatten(0, 1))
-        inputs = [batch[k] for k in INPUTS]
-        bev, depth_logits = model.encoder(*inputs)  # (B, C' * D, H, W), (B*N, Dd, h, w)
+        bev, depth_logits = model.encoder(*(batch[k] for k in INPUTS))  # (B, C' * D, H, W), (B*N, Dd, h, w)
         logits = model.head(bev)[:, :T]  # (B, T, D, H, W)
         total = focal_loss(logits, batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
         if "lidar_depth" in batch:
@@ -1960,7 +1965,6 @@ def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=
     the model and its loss history."""
     torch.manual_seed(cfg.seed + 1)  # the heads' (and scratch encoders') init
     model = UniWorld(cfg, task)
-    device = torch.device(device)
     if init is not None:
         load_state(model.encoder, init, "encoder")
     weights = class_weights(data["semantic"]).to(device) if task == "semantic" else None
@@ -2009,7 +2013,7 @@ def load_checkpoint(path, cfg: Config):
 
 def encoder_state(model):
     """The weights that transfer: image encoder, view transform and BEV encoder."""
-    return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    return {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
 
 
 # ---- 10. Metrics ------------------------------------------------------------
