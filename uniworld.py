@@ -191,7 +191,7 @@ class Config:
     @property
     def feature_size(self):
         """(h, w) of the image feature map."""
-        return self.image_size[0] // FEATURE_STRIDE, self.image_size[1] // FEATURE_STRIDE
+        return tuple(n // FEATURE_STRIDE for n in self.image_size)
 
     @property
     def bev_channels(self):
@@ -303,14 +303,16 @@ def make_scene(cfg: Config, seed):
     for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
         facing = (side > 0) * math.pi  # the yaw of a car to the road: cars face their traffic (right-hand traffic)
         parking = rng.random() < 0.6
-        road_edge.append(lanes * width + parking * PARKING_WIDTH)
-        sidewalk_edge.append(road_edge[-1] + rng.uniform(2.0, 4.0))
+        road = lanes * width + parking * PARKING_WIDTH  # |l| where this side's road ends
+        sidewalk = road + rng.uniform(2.0, 4.0)  # and its sidewalk
+        road_edge.append(road)
+        sidewalk_edge.append(sidewalk)
         s = start
         while s < end:  # a row of buildings behind the sidewalk and some grass
             length = rng.uniform(6, 15)
             depth = rng.uniform(6, 12)
             height = rng.uniform(4, 12)
-            setback = sidewalk_edge[-1] + rng.uniform(0.5, 4.0)
+            setback = sidewalk + rng.uniform(0.5, 4.0)
             color = FACADES[rng.integers(5)] * rng.uniform(0.8, 1.1)
             add(s + length / 2, side * (setback + depth / 2), (length, depth, height), color, BUILDING)
             s += length + rng.uniform(0.5, 5)
@@ -319,7 +321,7 @@ def make_scene(cfg: Config, seed):
                 add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, facing)
         s = start + rng.uniform(0, 10)
         while s < end:  # trees on the sidewalk: a trunk box and a crown sphere
-            l = side * (road_edge[-1] + (sidewalk_edge[-1] - road_edge[-1]) * rng.uniform(0.5, 0.85))
+            l = side * (road + (sidewalk - road) * rng.uniform(0.5, 0.85))
             trees.append((s, l, rng.uniform(1.0, 1.6)))
             add(s, l, (0.35, 0.35, 2.4), (0.40, 0.28, 0.18), VEGETATION)
             s += rng.uniform(7, 16)
@@ -375,8 +377,9 @@ def ego_pose(scene: Scene, t):
     l = scene.ego_lane + amp * math.sin(omega * t + phase)
     dl_dt = amp * omega * math.cos(omega * t + phase)
     yaw = scene.road_yaw + math.atan2(dl_dt, scene.ego_speed)
+    cos, sin = math.cos(yaw), math.sin(yaw)
     pose = np.eye(4)
-    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[:2, :2] = [[cos, -sin], [sin, cos]]
     pose[:2, 3] = road_to_world(scene, s, l)
     return pose
 
@@ -564,7 +567,7 @@ LIDAR_HEIGHT = 1.8  # m, the LiDAR spins on the roof at ego (0, 0, 1.8)
 
 def lidar_dirs(cfg: Config):
     """Unit beam directions (beams * azimuths, 3) in the ego frame."""
-    el = np.radians(np.linspace(cfg.lidar_elevation[0], cfg.lidar_elevation[1], cfg.lidar_beams))
+    el = np.radians(np.linspace(*cfg.lidar_elevation, cfg.lidar_beams))
     # half a step off the ego axes: a return at exactly x = 0 or y = 0 would lie on a voxel boundary, where the
     # last bit of floating point (which differs between CPUs) picks its voxel
     az = (np.arange(cfg.lidar_azimuths) + 0.5) * (2 * math.pi / cfg.lidar_azimuths)
@@ -617,7 +620,7 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
     intrinsics, cam2ego, _ = camera_rig(cfg)
     pose = ego_pose(scene, t)
     hgt, wid = cfg.image_size
-    v, u = np.meshgrid(np.arange(hgt), np.arange(wid), indexing="ij")
+    v, u = np.indices((hgt, wid))
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
     images = []
     depth = []
@@ -705,7 +708,7 @@ def voxel_index(points, cfg: Config):
     D, H, W = cfg.grid_shape
     idx = np.floor((points - cfg.pc_range[:3]) / cfg.voxel_size).astype(np.int64)  # (P, 3) as (ix, iy, iz)
     inside = np.all((idx >= 0) & (idx < [W, H, D]), axis=1)  # floor, not truncation: -0.3 is -1, dropped
-    return (idx[inside, 2], idx[inside, 1], idx[inside, 0]), inside
+    return tuple(idx[inside][:, ::-1].T), inside
 
 
 def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
@@ -988,7 +991,7 @@ def load_data_tiny(path=DATA_TINY):
     file = os.path.join(path, "scenes.npz")
     try:
         with np.load(file) as npz:
-            data = {k: npz[k] for k in npz.files}
+            data = dict(npz)
     except FileNotFoundError:
         raise FileNotFoundError(f"{file} does not exist: {fix}") from None
     except Exception as e:
@@ -1694,8 +1697,7 @@ class OccupancyDecoder(nn.Module):
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
 
     def forward(self, bev):
-        B, C, H, W = bev.shape
-        x = bev.view(B, C // self.D, self.D, H, W)  # (B, C', D, H, W)
+        x = bev.unflatten(1, (-1, self.D))  # (B, C', D, H, W)
         # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
         x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
         return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
@@ -1781,8 +1783,7 @@ def class_weights(semantic):
 
 def semantic_logits(out):
     """The semantic head's (B, K * D, H, W) output read as (B, K, D, H, W) class logits."""
-    B, _, H, W = out.shape
-    return out.view(B, len(CLASSES), -1, H, W)
+    return out.unflatten(1, (len(CLASSES), -1))
 
 
 # Detection, CenterPoint in miniature: every vehicle is a peak on a BEV heatmap
@@ -1862,7 +1863,7 @@ def motion_loss(out, ids):
     centres now, and L1 on the offsets, weighted 0.1; out (B, 3T + 1, H, W)."""
     T = ids.shape[1]
     occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
-    pos = torch.tensor(2.0, device=out.device)
+    pos = out.new_tensor(2.0)
     seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
     pred = out[:, T + 1 :].unflatten(1, (T, 2)).movedim(2, -1)  # (B, T, H, W, 2)
     reg = F.l1_loss(pred[valid], offset.movedim(2, -1)[valid]) if valid.any() else 0.0
