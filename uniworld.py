@@ -416,13 +416,15 @@ def _in_cone(origin, dirs, centers, radii):
     rel = centers - origin
     axis = unit.mean(0)
     dist = np.linalg.norm(rel, axis=1)
-    if np.linalg.norm(axis) < 0.5:  # rays all around: cull by distance only
-        return dist < CULL_RADIUS + radii
-    axis /= np.linalg.norm(axis)
+    near = dist < CULL_RADIUS + radii
+    length = np.linalg.norm(axis)
+    if length < 0.5:  # rays all around: cull by distance only
+        return near
+    axis /= length
     half_angle = np.arccos(np.clip(unit @ axis, -1, 1)).max()
     angle = np.arccos(np.clip(rel @ axis / np.maximum(dist, 1e-9), -1, 1))
     slack = np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1))
-    return (dist < CULL_RADIUS + radii) & ((angle - slack < half_angle) | (dist <= radii))
+    return near & ((angle - slack < half_angle) | (dist <= radii))
 
 
 def cast_rays(scene: Scene, t, origin, dirs):
@@ -441,9 +443,9 @@ def cast_rays(scene: Scene, t, origin, dirs):
     _hit_boxes(scene, t, origin, dirs, hit)
     _hit_spheres(scene, origin, dirs, hit)
     on_ground = np.isfinite(hit["s"]) & (hit["cls"] == 0)
-    p = origin + hit["s"][on_ground, None] * dirs[on_ground]
-    hit["cls"][on_ground] = ground_class(scene, p[:, :2])
-    hit["color"][on_ground] = _ground_texture(scene, p[:, :2], hit["cls"][on_ground])
+    xy = (origin + hit["s"][on_ground, None] * dirs[on_ground])[:, :2]
+    hit["cls"][on_ground] = ground_class(scene, xy)
+    hit["color"][on_ground] = _ground_texture(scene, xy, hit["cls"][on_ground])
     return tuple(hit.values())  # s, cls, normal, color, box
 
 
@@ -596,9 +598,9 @@ def lidar_cast(scene: Scene, t, cfg: Config):
 
 def lidar_returns(ranges, cls, box, cfg: Config):
     """The returns of a lidar_cast: points (P, 3) in the ego frame, their class ids (P,) and box indices (P,)."""
-    hit = np.isfinite(ranges.ravel())
-    points = lidar_dirs(cfg)[hit] * ranges.ravel()[hit, None] + [0, 0, LIDAR_HEIGHT]
-    return points, cls.ravel()[hit], box.ravel()[hit]
+    hit = np.isfinite(ranges)  # (beams, azimuths)
+    points = lidar_dirs(cfg)[hit.ravel()] * ranges[hit, None] + [0, 0, LIDAR_HEIGHT]
+    return points, cls[hit], box[hit]
 
 
 def lidar_sweep(scene: Scene, t, cfg: Config):
@@ -671,7 +673,7 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     n = cfg.fused_keyframes if num_keyframes is None else num_keyframes
     if n < 1 or n % 2 == 0:
         raise ValueError(f"num_keyframes = {n}: must be odd and >= 1 (a window centred on keyframe kf)")
-    half = (n - 1) // 2  # keyframes on either side of kf
+    half = n // 2  # keyframes on either side of kf
     per = cfg.sweeps_between + 1  # sweeps per keyframe interval
     cache = {} if cache is None else cache
     world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
@@ -838,16 +840,16 @@ def depth_targets(points, intrinsics, cam2ego, cfg: Config):
     s j + s - 1/2) (s = FEATURE_STRIDE, pixel centres at integers)."""
     h, w = cfg.feature_size
     d0, _, step = cfg.depth_bins
-    out = np.full((len(intrinsics), h * w), np.inf)
+    out = np.full((len(intrinsics), h, w), np.inf)
     for n, (intr, c2e) in enumerate(zip(intrinsics, cam2ego)):
         p = (points - c2e[:3, 3]) @ c2e[:3, :3]  # (P, 3) in the camera frame: R^T (p - t)
         p = p[p[:, 2] > 1e-3]
         pixels = (p @ intr.T)[:, :2].T / p[:, 2]  # (2, P): (u, v) of each point
         j, i = np.floor((pixels + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell (column, row) of each pixel
         inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
-        np.minimum.at(out[n], i[inside] * w + j[inside], p[inside, 2])  # the nearest return of every cell
+        np.minimum.at(out[n], (i[inside], j[inside]), p[inside, 2])  # the nearest return of every cell
     bins = np.floor((out - d0) / step)
-    return np.where((bins >= 0) & (bins < cfg.num_depth_bins), bins, -1).reshape(-1, h, w).astype(np.int8)
+    return np.where((bins >= 0) & (bins < cfg.num_depth_bins), bins, -1).astype(np.int8)
 
 
 # ---- 5. Datasets ------------------------------------------------------------
@@ -1534,7 +1536,7 @@ def splat(features, points, cfg: Config):
     cell = (torch.arange(B, device=points.device)[:, None] * H + idx[..., 1]) * W + idx[..., 0]  # (B, P) flat ids
     cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
     bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))  # (B*H*W+1, C)
-    return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
+    return bev[:-1].view(B, H, W, C).movedim(-1, 1)  # (B, C, H, W)
 
 
 def warp_bev(bev, past2now, cfg: Config):
@@ -1555,7 +1557,7 @@ def warp_bev(bev, past2now, cfg: Config):
     p = bev.new_tensor(voxel_centers(cfg)[0, :, :, :2])  # (H, W, 2): cell centres
     q = (p - t[:, None, None, :2].to(bev.dtype)) @ R[:, None, :2, :2].to(bev.dtype)  # (B, H, W, 2): R^T (p - t)
     grid = torch.stack([(q[..., 0] - x0) / (x1 - x0), (q[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1  # W indexes x, H y
-    return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C, H, W)
+    return F.grid_sample(bev, grid, align_corners=False)  # (B, C, H, W); bilinear, zeros off the grid
 
 
 def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
@@ -1564,7 +1566,7 @@ def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
     B, C = context.shape[0], context.shape[2]
     lifted = depth_logits.softmax(2)[:, :, :, None] * context[:, :, None]  # (B, N, Dd, C, h, w)
-    lifted = lifted.permute(0, 1, 2, 4, 5, 3)  # (B, N, Dd, h, w, C)
+    lifted = lifted.movedim(3, -1)  # (B, N, Dd, h, w, C)
     points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
     return splat(lifted.reshape(B, -1, C), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
 
@@ -1597,7 +1599,7 @@ class ImageEncoder(nn.Module):
 
     def forward(self, x):
         out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
-        return out[:, : self.num_bins], out[:, self.num_bins :]  # (B*N, Dd, h, w), (B*N, C, h, w)
+        return out.tensor_split([self.num_bins], 1)  # (B*N, Dd, h, w), (B*N, C, h, w)
 
 
 class BEVEncoder(nn.Module):
@@ -1662,7 +1664,7 @@ class Encoder(nn.Module):
             images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4), past2now=(frames - 1, 4, 4)
         )
         for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
-            if tuple(x.shape) != (B, *shapes[name]):
+            if x.shape != (B, *shapes[name]):
                 expected = ", ".join(map(str, shapes[name]))
                 raise ValueError(f"{name}: expected shape (B, {expected}), got {tuple(x.shape)}")
         if frames < 1 + h:
@@ -1852,8 +1854,7 @@ def motion_targets(ids):
             at = ids[b] == i  # (T, H, W): its cells at every horizon
             cx, cy = xx[at[0]].mean(), yy[at[0]].mean()
             heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
-            offset[b, :, 0] += np.where(at, cx - xx, 0)  # the instances are disjoint, so each cell gets one
-            offset[b, :, 1] += np.where(at, cy - yy, 0)
+            offset[b] += np.where(at[:, None], np.stack([cx - xx, cy - yy]), 0)  # disjoint: each cell gets one
             valid[b] |= at
     return ids > 0, heat, offset, valid
 
