@@ -344,14 +344,13 @@ def make_scene(cfg: Config, seed):
                         add(s, l, CAR_SIZE, paint(), VEHICLE, facing, v)
     b = np.array(boxes, float)  # (J, 11), the columns of `boxes`
     t = np.array(trees)  # (Q, 3)
-    size = b[:, 2:5]
     yaw = rng.uniform(-math.pi, math.pi)  # where the street lies in the world
     origin = rng.uniform(-100, 100, 2)
     return Scene(  # the keywords in the order of the fields, which is also the order of the random draws
         road_origin=origin,
         road_yaw=yaw,
-        box_center=np.column_stack([origin + rotate_yaw(b[:, :2], yaw), size[:, 2] / 2]),  # on the ground
-        box_half=size / 2,
+        box_center=np.column_stack([origin + rotate_yaw(b[:, :2], yaw), b[:, 4] / 2]),  # on the ground
+        box_half=b[:, 2:5] / 2,
         box_yaw=yaw + b[:, 5],  # + the yaw to the road
         box_velocity=rotate_yaw(np.column_stack([b[:, 6], np.zeros(len(b))]), yaw),  # from the speed along s
         box_color=np.clip(b[:, 7:10], 0, 1),
@@ -473,8 +472,7 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     k = k[r]
     d_hit = d_loc[:, r, k].T  # (R', 3) local directions
     axis = enter[:, r, k].argmax(0)  # the face the ray entered by
-    n_loc = np.zeros((len(r), 3))
-    n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
+    n_loc = np.where(np.arange(3) == axis[:, None], -np.sign(d_hit), 0.0)  # (R', 3): that face's normal, local
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
     hit["s"][r] = s[r]
     hit["cls"][r] = scene.box_class[near[k]]
@@ -498,14 +496,15 @@ def _hit_spheres(scene: Scene, origin, dirs, hit):
     s = np.where(s > 0, s, np.inf)
     k = s.argmin(1)
     s = s.min(1)
-    r = s < hit["s"]
+    r = s < hit["s"]  # the rays whose nearest hit so far is this sphere
+    k = k[r]
     p = origin + s[r, None] * dirs[r]
-    hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
+    hit["normal"][r] = (p - c[k]) / rad[k, None]
     hit["s"][r] = s[r]
     hit["cls"][r] = VEGETATION
     hit["box"][r] = -1
     leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
-    hit["color"][r] = scene.sphere_color[near][k[r]] * leaf[:, None]
+    hit["color"][r] = scene.sphere_color[near][k] * leaf[:, None]
 
 
 def _box_texture(base, cls, n_loc, p_loc, half):
@@ -526,7 +525,7 @@ def _box_texture(base, cls, n_loc, p_loc, half):
 
 def _ground_texture(scene, xy, cls):
     s, l = world_to_road(scene, xy)
-    col = CLASS_COLORS[cls].copy()
+    col = CLASS_COLORS[cls]  # (R', 3), a copy (fancy indexing)
     k = np.round(np.abs(l) / scene.lane_width)  # the nearest lane boundary: 0 the centre line, `lanes` the edge line
     dashed = (k < scene.lanes) & (s % 6.0 < 3.0) | (k == scene.lanes)
     on_line = (np.abs(np.abs(l) - k * scene.lane_width) < 0.12) & dashed
@@ -1850,7 +1849,7 @@ def motion_targets(ids):
     valid = np.zeros(ids.shape, bool)
     offset = np.zeros((B, T, 2, H, W), np.float32)
     for b in range(B):
-        for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
+        for i in np.setdiff1d(ids[b, 0], 0):  # the vehicles there now
             at = ids[b] == i  # (T, H, W): its cells at every horizon
             cx, cy = xx[at[0]].mean(), yy[at[0]].mean()
             heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
