@@ -473,12 +473,13 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     d_hit = d_loc[:, r, k].T  # (R', 3) local directions
     axis = enter[:, r, k].argmax(0)  # the face the ray entered by
     n_loc = np.where(np.arange(3) == axis[:, None], -np.sign(d_hit), 0.0)  # (R', 3): that face's normal, local
+    j = near[k]  # the boxes hit, as indices into the scene's
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
     hit["s"][r] = s[r]
-    hit["cls"][r] = scene.box_class[near[k]]
-    hit["box"][r] = near[k]
+    hit["cls"][r] = scene.box_class[j]
+    hit["box"][r] = j
     p_loc = o_loc[k] + s[r, None] * d_hit
-    hit["color"][r] = _box_texture(scene.box_color[near[k]], scene.box_class[near[k]], n_loc, p_loc, half[k])
+    hit["color"][r] = _box_texture(scene.box_color[j], scene.box_class[j], n_loc, p_loc, half[k])
 
 
 def _hit_spheres(scene: Scene, origin, dirs, hit):
@@ -1806,8 +1807,8 @@ def detection_targets(boxes, cfg: Config):
     heat = np.zeros((B, H, W), np.float32)
     reg = np.zeros((B, 10, H, W), np.float32)
     mask = np.zeros((B, H, W), bool)
-    for b in range(B):
-        for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
+    for b, sample in enumerate(boxes):
+        for x, y, z, length, width, height, yaw, vx, vy in sample[~np.isnan(sample[:, 0])]:
             fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
             ix, iy = math.floor(fx), math.floor(fy)
             heat[b] = np.maximum(heat[b], gaussian(ix, iy, H, W))
