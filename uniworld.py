@@ -717,9 +717,8 @@ def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
     """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes kf, kf+1,
     ..., kf+F, every one in the ego frame of keyframe kf."""
     cache = {} if cache is None else cache
-    return np.stack(
-        [voxelize(fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache), cfg) for k in range(1 + cfg.future_frames)]
-    )
+    horizons = range(1 + cfg.future_frames)  # k = 0 (now), 1, ..., F
+    return np.stack([voxelize(fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache), cfg) for k in horizons])
 
 
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
