@@ -192,7 +192,7 @@ class Config:
     @property
     def feature_size(self):
         """(h, w) of the image feature map."""
-        return self.image_size[0] // FEATURE_STRIDE, self.image_size[1] // FEATURE_STRIDE
+        return tuple(n // FEATURE_STRIDE for n in self.image_size)
 
     @property
     def bev_channels(self):
@@ -302,24 +302,27 @@ def make_scene(cfg: Config, seed):
     t0 = -4 * cfg.keyframe_dt
     t1 = (cfg.keyframes_per_scene + cfg.future_frames + 2) * cfg.keyframe_dt
     for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
+        facing = (side > 0) * math.pi  # the yaw of a car to the road: cars face their traffic (right-hand traffic)
         parking = rng.random() < 0.6
-        road_edge.append(lanes * width + parking * PARKING_WIDTH)
-        sidewalk_edge.append(road_edge[-1] + rng.uniform(2.0, 4.0))
+        road = lanes * width + parking * PARKING_WIDTH  # |l| where this side's road ends
+        sidewalk = road + rng.uniform(2.0, 4.0)  # and its sidewalk
+        road_edge.append(road)
+        sidewalk_edge.append(sidewalk)
         s = start
         while s < end:  # a row of buildings behind the sidewalk and some grass
             length = rng.uniform(6, 15)
             depth = rng.uniform(6, 12)
             height = rng.uniform(4, 12)
-            setback = sidewalk_edge[-1] + rng.uniform(0.5, 4.0)
+            setback = sidewalk + rng.uniform(0.5, 4.0)
             color = FACADES[rng.integers(5)] * rng.uniform(0.8, 1.1)
             add(s + length / 2, side * (setback + depth / 2), (length, depth, height), color, BUILDING)
             s += length + rng.uniform(0.5, 5)
         for s in np.arange(start, end, CAR_SIZE[0] + 3.5) + rng.uniform(0, 3):  # parked cars face their traffic
             if parking and rng.random() < 0.6:
-                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, yaw=(side > 0) * math.pi)
+                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, facing)
         s = start + rng.uniform(0, 10)
         while s < end:  # trees on the sidewalk: a trunk box and a crown sphere
-            l = side * (road_edge[-1] + (sidewalk_edge[-1] - road_edge[-1]) * rng.uniform(0.5, 0.85))
+            l = side * (road + (sidewalk - road) * rng.uniform(0.5, 0.85))
             trees.append((s, l, rng.uniform(1.0, 1.6)))
             add(s, l, (0.35, 0.35, 2.4), (0.40, 0.28, 0.18), VEGETATION)
             s += rng.uniform(7, 16)
@@ -329,37 +332,41 @@ def make_scene(cfg: Config, seed):
             ego = side < 0 and i == ego_index
             anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), draw_speed(direction))
             if not ego:
-                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, anchor[1])
+                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, facing, anchor[1])
             for step in (1, -1):
                 s, v = anchor
                 while start < s < end:
                     v_next = draw_speed(direction)
-                    rear, front = (v, v_next) if step > 0 else (v_next, v)  # the gap s_front - s_rear shrinks by
-                    closing = max((rear - front) * t1, (rear - front) * t0)  # at most this much within [t0, t1]
+                    shrink = step * (v - v_next)  # how fast the gap s_front - s_rear shrinks: v_rear - v_front
+                    closing = max(shrink * t1, shrink * t0)  # the most it shrinks by within [t0, t1]
                     s = s + step * (CAR_SIZE[0] + CAR_GAP + closing + rng.exponential(8.0))
                     v = v_next
                     if start < s < end:
-                        add(s, l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, v)
-    b = np.array(boxes, float)
-    t = np.array(trees)
-    s, l = b[:, 0], b[:, 1]
-    size = b[:, 2:5]
-    yaw_to_road = b[:, 5]
-    speed = b[:, 6]
-    color = b[:, 7:10]
-    cls = b[:, 10]
+                        add(s, l, CAR_SIZE, paint(), VEHICLE, facing, v)
+    b = np.array(boxes, float)  # (J, 11), the columns of `boxes`
+    t = np.array(trees)  # (Q, 3)
     yaw = rng.uniform(-math.pi, math.pi)  # where the street lies in the world
     origin = rng.uniform(-100, 100, 2)
-    centre = np.column_stack([origin + rotate_yaw(np.stack([s, l], -1), yaw), size[:, 2] / 2])  # on the ground
-    velocity = rotate_yaw(np.stack([speed, np.zeros_like(speed)], -1), yaw)
-    boxes = dict(box_center=centre, box_half=size / 2, box_yaw=yaw + yaw_to_road, box_velocity=velocity)
-    boxes.update(box_color=np.clip(color, 0, 1), box_class=cls.astype(int))
-    crowns = dict(sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]))
-    crowns.update(sphere_radius=t[:, 2], sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)))
-    weave = (rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi))
-    ego = dict(ego_speed=ego_speed, ego_lane=-(ego_index + 0.5) * width, weave=weave)
-    street = dict(lanes=int(lanes), lane_width=width, road_edge=tuple(road_edge), sidewalk_edge=tuple(sidewalk_edge))
-    return Scene(road_origin=origin, road_yaw=yaw, **boxes, **crowns, **ego, **street)
+    return Scene(  # the keywords in the order of the fields, which is also the order of the random draws
+        road_origin=origin,
+        road_yaw=yaw,
+        box_center=np.column_stack([origin + rotate_yaw(b[:, :2], yaw), b[:, 4] / 2]),  # on the ground
+        box_half=b[:, 2:5] / 2,
+        box_yaw=yaw + b[:, 5],  # + the yaw to the road
+        box_velocity=rotate_yaw(np.column_stack([b[:, 6], np.zeros(len(b))]), yaw),  # from the speed along s
+        box_color=np.clip(b[:, 7:10], 0, 1),
+        box_class=b[:, 10].astype(int),
+        sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]),
+        sphere_radius=t[:, 2],
+        sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)),
+        ego_speed=ego_speed,
+        ego_lane=-(ego_index + 0.5) * width,
+        weave=(rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi)),
+        lanes=int(lanes),
+        lane_width=width,
+        road_edge=tuple(road_edge),
+        sidewalk_edge=tuple(sidewalk_edge),
+    )
 
 
 def ego_pose(scene: Scene, t):
@@ -370,8 +377,9 @@ def ego_pose(scene: Scene, t):
     l = scene.ego_lane + amp * math.sin(omega * t + phase)
     dl_dt = amp * omega * math.cos(omega * t + phase)
     yaw = scene.road_yaw + math.atan2(dl_dt, scene.ego_speed)
+    cos, sin = math.cos(yaw), math.sin(yaw)
     pose = np.eye(4)
-    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[:2, :2] = [[cos, -sin], [sin, cos]]
     pose[:2, 3] = road_to_world(scene, s, l)
     return pose
 
@@ -408,13 +416,15 @@ def _in_cone(origin, dirs, centers, radii):
     rel = centers - origin
     axis = unit.mean(0)
     dist = np.linalg.norm(rel, axis=1)
-    if np.linalg.norm(axis) < 0.5:  # rays all around: cull by distance only
-        return dist < CULL_RADIUS + radii
-    axis /= np.linalg.norm(axis)
+    near = dist < CULL_RADIUS + radii
+    length = np.linalg.norm(axis)
+    if length < 0.5:  # rays all around: cull by distance only
+        return near
+    axis /= length
     half_angle = np.arccos(np.clip(unit @ axis, -1, 1)).max()
     angle = np.arccos(np.clip(rel @ axis / np.maximum(dist, 1e-9), -1, 1))
     slack = np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1))
-    return (dist < CULL_RADIUS + radii) & ((angle - slack < half_angle) | (dist <= radii))
+    return near & ((angle - slack < half_angle) | (dist <= radii))
 
 
 def cast_rays(scene: Scene, t, origin, dirs):
@@ -428,15 +438,15 @@ def cast_rays(scene: Scene, t, origin, dirs):
     R = len(dirs)
     with np.errstate(divide="ignore", invalid="ignore"):
         ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)  # the plane z = 0
-    hit = dict(s=ground, cls=np.zeros(R, int), normal=np.tile([0.0, 0.0, 1.0], (R, 1)), color=np.zeros((R, 3)))
-    hit["box"] = np.full(R, -1)
+    normal = np.tile([0.0, 0.0, 1.0], (R, 1))
+    hit = dict(s=ground, cls=np.zeros(R, int), normal=normal, color=np.zeros((R, 3)), box=np.full(R, -1))
     _hit_boxes(scene, t, origin, dirs, hit)
     _hit_spheres(scene, origin, dirs, hit)
     on_ground = np.isfinite(hit["s"]) & (hit["cls"] == 0)
-    p = origin + hit["s"][on_ground, None] * dirs[on_ground]
-    hit["cls"][on_ground] = ground_class(scene, p[:, :2])
-    hit["color"][on_ground] = _ground_texture(scene, p[:, :2], hit["cls"][on_ground])
-    return hit["s"], hit["cls"], hit["normal"], hit["color"], hit["box"]
+    xy = (origin + hit["s"][on_ground, None] * dirs[on_ground])[:, :2]
+    hit["cls"][on_ground] = ground_class(scene, xy)
+    hit["color"][on_ground] = _ground_texture(scene, xy, hit["cls"][on_ground])
+    return tuple(hit.values())  # s, cls, normal, color, box
 
 
 def _hit_boxes(scene: Scene, t, origin, dirs, hit):
@@ -458,19 +468,19 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     s_in, s_out = enter.max(0), np.maximum(s1, s2).min(0)  # (R, J'): where the ray enters and leaves the box
     s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
     k = s_in.argmin(1)  # the nearest box of every ray
-    s = s_in[np.arange(len(dirs)), k]
+    s = s_in.min(1)
     r = np.nonzero(s < hit["s"])[0]  # the rays whose nearest hit so far is this box
     k = k[r]
     d_hit = d_loc[:, r, k].T  # (R', 3) local directions
     axis = enter[:, r, k].argmax(0)  # the face the ray entered by
-    n_loc = np.zeros((len(r), 3))
-    n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
+    n_loc = np.where(np.arange(3) == axis[:, None], -np.sign(d_hit), 0.0)  # (R', 3): that face's normal, local
+    j = near[k]  # the boxes hit, as indices into the scene's
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
     hit["s"][r] = s[r]
-    hit["cls"][r] = scene.box_class[near[k]]
-    hit["box"][r] = near[k]
+    hit["cls"][r] = scene.box_class[j]
+    hit["box"][r] = j
     p_loc = o_loc[k] + s[r, None] * d_hit
-    hit["color"][r] = _box_texture(scene.box_color[near[k]], scene.box_class[near[k]], n_loc, p_loc, half[k])
+    hit["color"][r] = _box_texture(scene.box_color[j], scene.box_class[j], n_loc, p_loc, half[k])
 
 
 def _hit_spheres(scene: Scene, origin, dirs, hit):
@@ -487,15 +497,16 @@ def _hit_spheres(scene: Scene, origin, dirs, hit):
     s = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
     s = np.where(s > 0, s, np.inf)
     k = s.argmin(1)
-    s = s[np.arange(len(dirs)), k]
-    r = s < hit["s"]
+    s = s.min(1)
+    r = s < hit["s"]  # the rays whose nearest hit so far is this sphere
+    k = k[r]
     p = origin + s[r, None] * dirs[r]
-    hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
+    hit["normal"][r] = (p - c[k]) / rad[k, None]
     hit["s"][r] = s[r]
     hit["cls"][r] = VEGETATION
     hit["box"][r] = -1
     leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
-    hit["color"][r] = scene.sphere_color[near][k[r]] * leaf[:, None]
+    hit["color"][r] = scene.sphere_color[near][k] * leaf[:, None]
 
 
 def _box_texture(base, cls, n_loc, p_loc, half):
@@ -516,7 +527,7 @@ def _box_texture(base, cls, n_loc, p_loc, half):
 
 def _ground_texture(scene, xy, cls):
     s, l = world_to_road(scene, xy)
-    col = CLASS_COLORS[cls].copy()
+    col = CLASS_COLORS[cls]  # (R', 3), a copy (fancy indexing)
     k = np.round(np.abs(l) / scene.lane_width)  # the nearest lane boundary: 0 the centre line, `lanes` the edge line
     dashed = (k < scene.lanes) & (s % 6.0 < 3.0) | (k == scene.lanes)
     on_line = (np.abs(np.abs(l) - k * scene.lane_width) < 0.12) & dashed
@@ -532,18 +543,19 @@ def camera_rig(cfg: Config):
 
     Returns intrinsics (N, 3, 3), cam2ego (N, 4, 4) and the names (N,).
     """
-    rig = [  # name, x, y, z in the ego frame (m), yaw (deg), horizontal fov (deg)
-        ("front", 1.5, 0.0, 1.5, 0.0, cfg.camera_fov),
-        ("front_right", 1.3, -0.5, 1.5, -55.0, cfg.camera_fov),
-        ("front_left", 1.3, 0.5, 1.5, 55.0, cfg.camera_fov),
-        ("back", -1.0, 0.0, 1.5, 180.0, cfg.back_camera_fov),
-        ("back_left", -0.6, 0.5, 1.5, 110.0, cfg.camera_fov),
-        ("back_right", -0.6, -0.5, 1.5, -110.0, cfg.camera_fov),
+    rig = [  # name, x, y, z in the ego frame (m), yaw (deg)
+        ("front", 1.5, 0.0, 1.5, 0.0),
+        ("front_right", 1.3, -0.5, 1.5, -55.0),
+        ("front_left", 1.3, 0.5, 1.5, 55.0),
+        ("back", -1.0, 0.0, 1.5, 180.0),
+        ("back_left", -0.6, 0.5, 1.5, 110.0),
+        ("back_right", -0.6, -0.5, 1.5, -110.0),
     ]
     hgt, wid = cfg.image_size
     intrinsics = np.zeros((6, 3, 3))
     cam2ego = np.tile(np.eye(4), (6, 1, 1))
-    for i, (_, x, y, z, yaw, fov) in enumerate(rig):
+    for i, (name, x, y, z, yaw) in enumerate(rig):
+        fov = cfg.back_camera_fov if name == "back" else cfg.camera_fov  # horizontal, degrees
         f = (wid / 2) / math.tan(math.radians(fov) / 2)  # the image spans u in [-0.5, wid - 0.5]
         intrinsics[i] = [[f, 0, (wid - 1) / 2], [0, f, (hgt - 1) / 2], [0, 0, 1]]
         c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
@@ -558,7 +570,7 @@ LIDAR_HEIGHT = 1.8  # m, the LiDAR spins on the roof at ego (0, 0, 1.8)
 
 def lidar_dirs(cfg: Config):
     """Unit beam directions (beams * azimuths, 3) in the ego frame."""
-    el = np.radians(np.linspace(cfg.lidar_elevation[0], cfg.lidar_elevation[1], cfg.lidar_beams))
+    el = np.radians(np.linspace(*cfg.lidar_elevation, cfg.lidar_beams))
     # half a step off the ego axes: a return at exactly x = 0 or y = 0 would lie on a voxel boundary, where the
     # last bit of floating point (which differs between CPUs) picks its voxel
     az = (np.arange(cfg.lidar_azimuths) + 0.5) * (2 * math.pi / cfg.lidar_azimuths)
@@ -573,7 +585,7 @@ def lidar_cast(scene: Scene, t, cfg: Config):
     ground and tree crowns)."""
     pose = ego_pose(scene, t)
     d_ego = lidar_dirs(cfg)
-    origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
+    origin = transform(pose, [0, 0, LIDAR_HEIGHT])
     dist = np.empty(len(d_ego))
     cls = np.empty(len(d_ego), int)
     box = np.empty(len(d_ego), int)
@@ -587,9 +599,9 @@ def lidar_cast(scene: Scene, t, cfg: Config):
 
 def lidar_returns(ranges, cls, box, cfg: Config):
     """The returns of a lidar_cast: points (P, 3) in the ego frame, their class ids (P,) and box indices (P,)."""
-    hit = np.isfinite(ranges.ravel())
-    points = lidar_dirs(cfg)[hit] * ranges.ravel()[hit, None] + [0, 0, LIDAR_HEIGHT]
-    return points, cls.ravel()[hit], box.ravel()[hit]
+    hit = np.isfinite(ranges)  # (beams, azimuths)
+    points = lidar_dirs(cfg)[hit.ravel()] * ranges[hit, None] + [0, 0, LIDAR_HEIGHT]
+    return points, cls[hit], box[hit]
 
 
 def lidar_sweep(scene: Scene, t, cfg: Config):
@@ -611,23 +623,28 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
     intrinsics, cam2ego, _ = camera_rig(cfg)
     pose = ego_pose(scene, t)
     hgt, wid = cfg.image_size
-    v, u = np.meshgrid(np.arange(hgt), np.arange(wid), indexing="ij")
+    v, u = np.indices((hgt, wid))
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
     images = []
     depth = []
-    for i in range(len(intrinsics)):
-        cam2world = pose @ cam2ego[i]
-        d = (pix @ np.linalg.inv(intrinsics[i]).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
+    for intr, c2e in zip(intrinsics, cam2ego):
+        cam2world = pose @ c2e
+        d = (pix @ np.linalg.inv(intr).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
         z, _, normal, color, _ = cast_rays(scene, t, cam2world[:3, 3], d)
         length = np.linalg.norm(d, axis=1)  # metres per unit of depth along each ray
         light = 0.45 + 0.55 * np.clip(normal @ SUN, 0, 1)
-        fog = np.exp(-np.where(np.isfinite(z), z * length, np.inf) / 60.0)[:, None]
+        fog = np.exp(-z * length / 60.0)[:, None]  # 0 where nothing is hit (z = inf): all sky there
         sky = SKY * (1.0 - 0.25 * np.clip(-d[:, 2:3] / length[:, None], -1, 1))
-        rgb = np.where(np.isfinite(z)[:, None], (color * light[:, None]) * fog + sky * (1 - fog), sky)
+        rgb = (color * light[:, None]) * fog + sky * (1 - fog)
         images.append(rgb.reshape(hgt, wid, 3).transpose(2, 0, 1))
         depth.append(z.reshape(hgt, wid))
-    frame = dict(intrinsics=intrinsics.astype(np.float32), cam2ego=cam2ego.astype(np.float32), ego2world=pose)
-    frame.update(images=np.clip(np.stack(images), 0, 1).astype(np.float32), depth=np.stack(depth).astype(np.float32))
+    frame = dict(
+        intrinsics=intrinsics.astype(np.float32),
+        cam2ego=cam2ego.astype(np.float32),
+        ego2world=pose,
+        images=np.clip(np.stack(images), 0, 1).astype(np.float32),
+        depth=np.stack(depth).astype(np.float32),
+    )
     if lidar:
         points, frame["lidar_labels"], _ = lidar_sweep(scene, t, cfg)
         frame["lidar"] = points.astype(np.float32)
@@ -645,17 +662,6 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
 # standing in for human annotation.
 
 
-def cached_sweep(scene: Scene, sweep, cfg: Config, cache):
-    """LiDAR sweep number `sweep` (at t = sweep * keyframe_dt / (sweeps_between + 1)), cast once per cache: its
-    returns in the world frame, their class ids and box indices."""
-    if sweep not in cache:
-        t = sweep * cfg.keyframe_dt / (cfg.sweeps_between + 1)
-        points, cls, box = lidar_sweep(scene, t, cfg)
-        pose = ego_pose(scene, t)
-        cache[sweep] = (transform(pose, points), cls, box)  # ego(t) -> world
-    return cache[sweep]
-
-
 def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, cache=None, with_labels=False):
     """LiDAR of `num_keyframes` keyframes centred on keyframe kf, plus the sweeps
     between them, in the ego frame of keyframe `ego_kf` (default kf). With
@@ -668,7 +674,7 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     n = cfg.fused_keyframes if num_keyframes is None else num_keyframes
     if n < 1 or n % 2 == 0:
         raise ValueError(f"num_keyframes = {n}: must be odd and >= 1 (a window centred on keyframe kf)")
-    half = (n - 1) // 2  # keyframes on either side of kf
+    half = n // 2  # keyframes on either side of kf
     per = cfg.sweeps_between + 1  # sweeps per keyframe interval
     cache = {} if cache is None else cache
     world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
@@ -676,7 +682,10 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     labels = []
     for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
         t = sweep * cfg.keyframe_dt / per
-        world, c, box = cached_sweep(scene, sweep, cfg, cache)
+        if sweep not in cache:  # cast once per cache: the returns in the world frame, their class ids and boxes
+            returns, c, box = lidar_sweep(scene, t, cfg)
+            cache[sweep] = (transform(ego_pose(scene, t), returns), c, box)  # ego(t) -> world
+        world, c, box = cache[sweep]
         if cfg.move_cars:  # the velocity of the box each point is on (0 for static ones and for the ground)
             v = np.where(box[:, None] >= 0, scene.box_velocity[box], 0.0)
             world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
@@ -702,15 +711,15 @@ def voxel_index(points, cfg: Config):
     D, H, W = cfg.grid_shape
     idx = np.floor((points - cfg.pc_range[:3]) / cfg.voxel_size).astype(np.int64)  # (P, 3) as (ix, iy, iz)
     inside = np.all((idx >= 0) & (idx < [W, H, D]), axis=1)  # floor, not truncation: -0.3 is -1, dropped
-    return (idx[inside, 2], idx[inside, 1], idx[inside, 0]), inside
+    return tuple(idx[inside][:, ::-1].T), inside
 
 
 def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
     """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes kf, kf+1,
     ..., kf+F, every one in the ego frame of keyframe kf."""
     cache = {} if cache is None else cache
-    frames = [fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache) for k in range(1 + cfg.future_frames)]
-    return np.stack([voxelize(points, cfg) for points in frames])
+    horizons = range(1 + cfg.future_frames)  # k = 0 (now), 1, ..., F
+    return np.stack([voxelize(fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache), cfg) for k in horizons])
 
 
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
@@ -718,11 +727,8 @@ MOVING_MARGIN = 2  # voxels of free space around moving objects counted by movin
 
 def voxel_centers(cfg: Config):
     """Ego-frame centre of every voxel, (D, H, W, 3) as (x, y, z)."""
-    D, H, W = cfg.grid_shape
-    lo = np.array(cfg.pc_range[:3])
-    size = np.array(cfg.voxel_size)
-    iz, iy, ix = np.meshgrid(np.arange(D), np.arange(H), np.arange(W), indexing="ij")
-    return lo + (np.stack([ix, iy, iz], -1) + 0.5) * size
+    index = np.stack(np.indices(cfg.grid_shape)[::-1], -1)  # (D, H, W, 3): every voxel's (ix, iy, iz)
+    return np.add(cfg.pc_range[:3], (index + 0.5) * cfg.voxel_size)
 
 
 def box_ids(scene: Scene, t, points, keep):
@@ -767,7 +773,8 @@ def label_grid(scene: Scene, t, ego2world, cfg: Config, moving_only=False):
 def semantic_targets(scene: Scene, kf, cfg: Config):
     """Dense semantic occupancy (D, H, W) of keyframe kf, class ids in the ego
     frame: the "human annotation" a labelled dataset would provide."""
-    return label_grid(scene, kf * cfg.keyframe_dt, ego_pose(scene, kf * cfg.keyframe_dt), cfg)
+    t = kf * cfg.keyframe_dt
+    return label_grid(scene, t, ego_pose(scene, t), cfg)
 
 
 def moving_masks(scene: Scene, kf, cfg: Config):
@@ -798,9 +805,9 @@ def vehicle_boxes(scene: Scene, kf, cfg: Config):
     """Vehicles whose centre lies in the grid at keyframe kf, in its ego frame:
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
-    pose = ego_pose(scene, kf * cfg.keyframe_dt)
-    world = (boxes_at(scene, kf * cfg.keyframe_dt), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
-    return ego_boxes(pose, *world, scene.box_class == VEHICLE, cfg)
+    t = kf * cfg.keyframe_dt
+    world = (boxes_at(scene, t), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
+    return ego_boxes(ego_pose(scene, t), *world, scene.box_class == VEHICLE, cfg)
 
 
 def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
@@ -808,8 +815,7 @@ def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
     centre lies in the grid, in the ego frame: (M, 9) as (x, y, z, length, width, height, yaw, vx, vy)."""
     world2ego = np.linalg.inv(ego2world)
     c = transform(world2ego, center)
-    x0, y0, _, x1, y1, _ = cfg.pc_range
-    keep = keep & (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)
+    keep = keep & np.all((c[:, :2] >= cfg.pc_range[:2]) & (c[:, :2] < cfg.pc_range[3:5]), axis=1)
     ego_yaw = math.atan2(ego2world[1, 0], ego2world[0, 0])
     yaw = (yaw[keep] - ego_yaw + math.pi) % (2 * math.pi) - math.pi
     vel = velocity[keep] @ world2ego[:2, :2].T
@@ -834,17 +840,16 @@ def depth_targets(points, intrinsics, cam2ego, cfg: Config):
     s j + s - 1/2) (s = FEATURE_STRIDE, pixel centres at integers)."""
     h, w = cfg.feature_size
     d0, _, step = cfg.depth_bins
-    out = np.full((len(intrinsics), h * w), np.inf)
+    out = np.full((len(intrinsics), h, w), np.inf)
     for n, (intr, c2e) in enumerate(zip(intrinsics, cam2ego)):
         p = (points - c2e[:3, 3]) @ c2e[:3, :3]  # (P, 3) in the camera frame: R^T (p - t)
         p = p[p[:, 2] > 1e-3]
-        u, v = (p @ intr.T)[:, :2].T / p[:, 2]
-        j = np.floor((u + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell of each pixel
-        i = np.floor((v + 0.5) / FEATURE_STRIDE).astype(int)
+        pixels = (p @ intr.T)[:, :2].T / p[:, 2]  # (2, P): (u, v) of each point
+        j, i = np.floor((pixels + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell (column, row) of each pixel
         inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
-        np.minimum.at(out[n], i[inside] * w + j[inside], p[inside, 2])  # the nearest return of every cell
+        np.minimum.at(out[n], (i[inside], j[inside]), p[inside, 2])  # the nearest return of every cell
     bins = np.floor((out - d0) / step)
-    return np.where((bins >= 0) & (bins < cfg.num_depth_bins), bins, -1).reshape(-1, h, w).astype(np.int8)
+    return np.where((bins >= 0) & (bins < cfg.num_depth_bins), bins, -1).astype(np.int8)
 
 
 # ---- 5. Datasets ------------------------------------------------------------
@@ -894,17 +899,23 @@ def scene_samples(cfg: Config, seed, labels=LABELS):
             return depth_targets(own_sweep, frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg)
         raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
 
-    out = {}
+    samples = []
     for kf in range(cfg.keyframes_per_scene):
+        now = frames[kf]
         images = np.stack([frames[kf - j]["images"] for j in range(h, -1, -1)])  # (1 + h, N, 3, Hi, Wi), oldest first
-        world2now = np.linalg.inv(frames[kf]["ego2world"])
+        world2now = np.linalg.inv(now["ego2world"])
         past2now = np.array([world2now @ frames[kf - j]["ego2world"] for j in range(h, 0, -1)]).reshape(h, 4, 4)
-        sample = dict(images=np.round(images * 255).astype(np.uint8), past2now=past2now.astype(np.float32))
-        sample.update(intrinsics=frames[kf]["intrinsics"], cam2ego=frames[kf]["cam2ego"], scene=seed, keyframe=kf)
-        sample.update({name: label(name, kf) for name in labels})
-        for k, v in sample.items():
-            out.setdefault(k, []).append(v)
-    return {k: np.stack(v) for k, v in out.items()}
+        sample = dict(
+            images=np.round(images * 255).astype(np.uint8),
+            past2now=past2now.astype(np.float32),
+            intrinsics=now["intrinsics"],
+            cam2ego=now["cam2ego"],
+            scene=seed,
+            keyframe=kf,
+            **{name: label(name, kf) for name in labels},
+        )
+        samples.append(sample)
+    return {k: np.stack([sample[k] for sample in samples]) for k in samples[0]}
 
 
 def pad_boxes(boxes):
@@ -969,10 +980,10 @@ def make_data_tiny(path, cfg=None):
     cfg = cfg or Config()
     data = build_dataset(cfg, TINY_SEEDS)
     frames = [render_frame(make_scene(cfg, int(s)), int(kf), cfg) for s, kf in zip(data["scene"], data["keyframe"])]
-    data.update({k: np.stack([f[k] for f in frames]) for k in ("depth", "ego2world")})
-    data.update({k: np.concatenate([f[k] for f in frames]) for k in ("lidar", "lidar_labels")})
-    data["depth"] = data["depth"].astype(np.float16)
-    data["lidar_labels"] = data["lidar_labels"].astype(np.int8)
+    data["depth"] = np.stack([f["depth"] for f in frames]).astype(np.float16)
+    data["ego2world"] = np.stack([f["ego2world"] for f in frames])
+    data["lidar"] = np.concatenate([f["lidar"] for f in frames])
+    data["lidar_labels"] = np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8)
     data["lidar_count"] = np.array([len(f["lidar"]) for f in frames])
     data["config"] = json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS})
     write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
@@ -988,7 +999,7 @@ def load_data_tiny(path=DATA_TINY):
     file = os.path.join(path, "scenes.npz")
     try:
         with np.load(file) as npz:
-            data = {k: npz[k] for k in npz.files}
+            data = dict(npz)
     except FileNotFoundError:
         raise FileNotFoundError(f"{file} does not exist: {fix}") from None
     except Exception as e:
@@ -1469,7 +1480,7 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         # the sweeps after the previous keyframe up to kf's own (a sweep belongs to the next keyframe); the first
         # keyframe has only its own
         for sweep in range(max((kf - 1) * per + 1, keyframes[0] * per), kf * per + 1):
-            t = sweep * cfg.keyframe_dt / per  # as cached_sweep times them
+            t = sweep * cfg.keyframe_dt / per  # as fuse_lidar times them
             file = record("LIDAR_TOP", kf, t, sweep == kf * per, "pcd.bin")
             ranges, cls, box = lidar_cast(scene, t, cfg)
             ring = np.nonzero(np.isfinite(ranges))[0]  # (P,) the beam of every return
@@ -1578,7 +1589,7 @@ def frustum_points(cfg: Config, intrinsics, cam2ego):
     on pixel s*j, 1.5 pixels up and left of this; the features are learned,
     and LSS implementations differ on where a cell sits too.)
     """
-    if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape[-2:] != (4, 4) or intrinsics.shape[:-2] != cam2ego.shape[:-2]:
+    if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape != (*intrinsics.shape[:-2], 4, 4):
         got = f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
         raise ValueError(f"frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; {got}")
     s = FEATURE_STRIDE
@@ -1608,13 +1619,12 @@ def splat(features, points, cfg: Config):
         raise ValueError(f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; {got}")
     B, _, C = features.shape
     D, H, W = cfg.grid_shape
-    lo, size = (torch.tensor(x, device=points.device, dtype=points.dtype) for x in (cfg.pc_range[:3], cfg.voxel_size))
-    idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
-    inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
+    idx = torch.floor((points - points.new_tensor(cfg.pc_range[:3])) / points.new_tensor(cfg.voxel_size)).long()
+    inside = ((idx >= 0) & (idx < idx.new_tensor([W, H, D]))).all(-1)  # (B, P); idx is (B, P, 3) as (ix, iy, iz)
     cell = (torch.arange(B, device=points.device)[:, None] * H + idx[..., 1]) * W + idx[..., 0]  # (B, P) flat ids
     cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
     bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))  # (B*H*W+1, C)
-    return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
+    return bev[:-1].view(B, H, W, C).movedim(-1, 1)  # (B, C, H, W)
 
 
 def warp_bev(bev, past2now, cfg: Config):
@@ -1627,15 +1637,15 @@ def warp_bev(bev, past2now, cfg: Config):
     if bev.dim() != 4 or past2now.shape != (len(bev), 4, 4):
         shapes = f"{tuple(bev.shape)} and {tuple(past2now.shape)}"
         raise ValueError(f"warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); got {shapes}")
-    eye = torch.eye(4, dtype=past2now.dtype, device=past2now.device)
+    eye = torch.eye(4).to(past2now)
     R, t = past2now[:, :3, :3], past2now[:, :3, 3]
     if (R @ R.mT - eye[:3, :3]).abs().max() > 1e-4 or (past2now[:, 3] - eye[3]).abs().max() > 1e-6:
         raise ValueError("past2now must be rigid transforms: an orthonormal rotation, a translation, last row 0 0 0 1")
     x0, y0, _, x1, y1, _ = cfg.pc_range
-    p = torch.tensor(voxel_centers(cfg)[0, :, :, :2], dtype=bev.dtype, device=bev.device)  # (H, W, 2): cell centres
+    p = bev.new_tensor(voxel_centers(cfg)[0, :, :, :2])  # (H, W, 2): cell centres
     q = (p - t[:, None, None, :2].to(bev.dtype)) @ R[:, None, :2, :2].to(bev.dtype)  # (B, H, W, 2): R^T (p - t)
     grid = torch.stack([(q[..., 0] - x0) / (x1 - x0), (q[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1  # W indexes x, H y
-    return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C, H, W)
+    return F.grid_sample(bev, grid, align_corners=False)  # (B, C, H, W); bilinear, zeros off the grid
 
 
 def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
@@ -1644,13 +1654,15 @@ def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
     B, C = context.shape[0], context.shape[2]
     lifted = depth_logits.softmax(2)[:, :, :, None] * context[:, :, None]  # (B, N, Dd, C, h, w)
-    lifted = lifted.permute(0, 1, 2, 4, 5, 3)  # (B, N, Dd, h, w, C)
+    lifted = lifted.movedim(3, -1)  # (B, N, Dd, h, w, C)
     points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
     return splat(lifted.reshape(B, -1, C), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
 
 
-def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2):
-    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, 3, stride, dilation, dilation, bias=False)
+def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2, kernel=3):
+    """A convolution padded to keep the size (at stride 1), batch norm, ReLU."""
+    padding = dilation * (kernel // 2)
+    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False)
     return nn.Sequential(conv, (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out), nn.ReLU(inplace=True))
 
 
@@ -1663,14 +1675,19 @@ class ImageEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.image_channels
-        trunk = [conv_bn(3, c // 2, 2), conv_bn(c // 2, c, 2), conv_bn(c, c), conv_bn(c, c, dilation=2)]
-        self.trunk = nn.Sequential(*trunk, conv_bn(c, c, dilation=4))
+        self.trunk = nn.Sequential(
+            conv_bn(3, c // 2, 2),
+            conv_bn(c // 2, c, 2),
+            conv_bn(c, c),
+            conv_bn(c, c, dilation=2),
+            conv_bn(c, c, dilation=4),
+        )
         self.head = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1)
         self.num_bins = cfg.num_depth_bins
 
     def forward(self, x):
         out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
-        return out[:, : self.num_bins], out[:, self.num_bins :]  # (B*N, Dd, h, w), (B*N, C, h, w)
+        return out.tensor_split([self.num_bins], 1)  # (B*N, Dd, h, w), (B*N, C, h, w)
 
 
 class BEVEncoder(nn.Module):
@@ -1682,12 +1699,11 @@ class BEVEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.bev_width
-        c_out = cfg.bev_channels
         self.inp = conv_bn((1 + cfg.history_frames) * cfg.context_channels + 2, c)  # every keyframe + (x, y)
         self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.up1 = conv_bn(2 * c, c)
-        self.up0 = nn.Sequential(nn.Conv2d(2 * c, c_out, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+        self.up0 = conv_bn(2 * c, cfg.bev_channels, kernel=1)
 
     def forward(self, x):
         x0 = self.inp(x)  # (B, c, H, W)
@@ -1732,10 +1748,11 @@ class Encoder(nn.Module):
         cfg = self.cfg
         h = cfg.history_frames
         B, frames = images.shape[:2]
-        shapes = dict(images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4))
-        shapes["past2now"] = (frames - 1, 4, 4)
+        shapes = dict(
+            images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4), past2now=(frames - 1, 4, 4)
+        )
         for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
-            if tuple(x.shape) != (B, *shapes[name]):
+            if x.shape != (B, *shapes[name]):
                 expected = ", ".join(map(str, shapes[name]))
                 raise ValueError(f"{name}: expected shape (B, {expected}), got {tuple(x.shape)}")
         if frames < 1 + h:
@@ -1770,8 +1787,7 @@ class OccupancyDecoder(nn.Module):
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
 
     def forward(self, bev):
-        B, C, H, W = bev.shape
-        x = bev.view(B, C // self.D, self.D, H, W)  # (B, C', D, H, W)
+        x = bev.unflatten(1, (-1, self.D))  # (B, C', D, H, W)
         # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
         x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
         return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
@@ -1819,7 +1835,7 @@ class UniWorld(nn.Module):
         pre-training trains the image encoder on its own)."""
         if objective == "depth":
             return self.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
-        bev, depth_logits = self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"])
+        bev, depth_logits = self.encoder(*(batch[k] for k in INPUTS))
         return self.head(bev) if objective is None else (self.head(bev), depth_logits)
 
 
@@ -1861,8 +1877,7 @@ def class_weights(semantic):
 
 def semantic_logits(out):
     """The semantic head's (B, K * D, H, W) output read as (B, K, D, H, W) class logits."""
-    B, _, H, W = out.shape
-    return out.view(B, len(CLASSES), -1, H, W)
+    return out.unflatten(1, (len(CLASSES), -1))
 
 
 # Detection, CenterPoint in miniature: every vehicle is a peak on a BEV heatmap
@@ -1884,8 +1899,8 @@ def detection_targets(boxes, cfg: Config):
     heat = np.zeros((B, H, W), np.float32)
     reg = np.zeros((B, 10, H, W), np.float32)
     mask = np.zeros((B, H, W), bool)
-    for b in range(B):
-        for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
+    for b, sample in enumerate(boxes):
+        for x, y, z, length, width, height, yaw, vx, vy in sample[~np.isnan(sample[:, 0])]:
             fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
             ix, iy = math.floor(fx), math.floor(fy)
             heat[b] = np.maximum(heat[b], gaussian(ix, iy, H, W))
@@ -1909,7 +1924,7 @@ def heatmap_focal_loss(logits, heat):
 def detection_loss(out, boxes, cfg: Config):
     """Heatmap focal loss plus L1 on the regression at the centre cells; out (B, 11, H, W)."""
     heat, reg, mask = (torch.tensor(a, device=out.device) for a in detection_targets(boxes, cfg))
-    reg_loss = F.l1_loss(out[:, 1:].permute(0, 2, 3, 1)[mask], reg.permute(0, 2, 3, 1)[mask]) if mask.any() else 0.0
+    reg_loss = F.l1_loss(out[:, 1:].movedim(1, -1)[mask], reg.movedim(1, -1)[mask]) if mask.any() else 0.0
     return heatmap_focal_loss(out[:, 0], heat) + reg_loss
 
 
@@ -1927,12 +1942,11 @@ def motion_targets(ids):
     valid = np.zeros(ids.shape, bool)
     offset = np.zeros((B, T, 2, H, W), np.float32)
     for b in range(B):
-        for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
-            cx, cy = xx[ids[b, 0] == i].mean(), yy[ids[b, 0] == i].mean()
-            heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
+        for i in np.setdiff1d(ids[b, 0], 0):  # the vehicles there now
             at = ids[b] == i  # (T, H, W): its cells at every horizon
-            offset[b, :, 0] += np.where(at, cx - xx, 0)  # the instances are disjoint, so each cell gets one
-            offset[b, :, 1] += np.where(at, cy - yy, 0)
+            cx, cy = xx[at[0]].mean(), yy[at[0]].mean()
+            heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
+            offset[b] += np.where(at[:, None], np.stack([cx - xx, cy - yy]), 0)  # disjoint: each cell gets one
             valid[b] |= at
     return ids > 0, heat, offset, valid
 
@@ -1942,10 +1956,10 @@ def motion_loss(out, ids):
     centres now, and L1 on the offsets, weighted 0.1; out (B, 3T + 1, H, W)."""
     T = ids.shape[1]
     occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
-    pos = torch.tensor(2.0, device=out.device)
+    pos = out.new_tensor(2.0)
     seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
-    pred = out[:, T + 1 :].unflatten(1, (T, 2)).permute(0, 1, 3, 4, 2)  # (B, T, H, W, 2)
-    reg = F.l1_loss(pred[valid], offset.permute(0, 1, 3, 4, 2)[valid]) if valid.any() else 0.0
+    pred = out[:, T + 1 :].unflatten(1, (T, 2)).movedim(2, -1)  # (B, T, H, W, 2)
+    reg = F.l1_loss(pred[valid], offset.movedim(2, -1)[valid]) if valid.any() else 0.0
     return seg + heatmap_focal_loss(out[:, T], heat) + 0.1 * reg  # offsets of up to ~10 cells: 0.1 keeps them in scale
 
 
@@ -2003,8 +2017,8 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
     history = []
     start = time.time()
     order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size * world // n + 1)])  # epochs
-    for step in range(steps):
-        first = (step * world + rank) * cfg.batch_size  # this rank's shard of the step's global batch
+    for step in range(1, steps + 1):
+        first = ((step - 1) * world + rank) * cfg.batch_size  # this rank's shard of the step's global batch
         loss = loss_fn(net, data, np.sort(order[first : first + cfg.batch_size]))
         opt.zero_grad()
         loss.backward()
@@ -2012,11 +2026,11 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
         sched.step()
         history.append(loss.item())
         if after_step:
-            after_step(step + 1, model)
-        if log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
+            after_step(step, model)
+        if log_every and (step % log_every == 0 or step == steps):
             loss_avg = np.mean(history[-log_every:])
             seconds = time.time() - start
-            print(f"  {name} step {step + 1:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
+            print(f"  {name} step {step:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
     return history
 
 
@@ -2043,7 +2057,6 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
         raise ValueError(f"objective = {objective!r}: choose one of {OBJECTIVES}")
     torch.manual_seed(cfg.seed)  # weight init; scenes and batches draw from their own generators, seeded by cfg.seed
     model = UniWorld(cfg)
-    device = torch.device(device)
     T = 1 if objective == "3d" else 1 + cfg.future_frames  # volumes supervised
     if init is not None:
         load_state(model.encoder, init, "encoder")
@@ -2072,7 +2085,6 @@ def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=
     the model and its loss history."""
     torch.manual_seed(cfg.seed + 1)  # the heads' (and scratch encoders') init
     model = UniWorld(cfg, task)
-    device = torch.device(device)
     if init is not None:
         load_state(model.encoder, init, "encoder")
     weights = class_weights(data["semantic"]).to(device) if task == "semantic" else None
@@ -2121,7 +2133,7 @@ def load_checkpoint(path, cfg: Config):
 
 def encoder_state(model):
     """The weights that transfer: image encoder, view transform and BEV encoder."""
-    return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    return {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
 
 
 # ---- 10. Metrics ------------------------------------------------------------
