@@ -2375,8 +2375,9 @@ def moving_boxes(boxes):
 def moved_present(data, cfg: Config):
     """The oracle forecast (S, T, D, H, W) bool: the true present (the target of now) with the voxels above the
     ground of each moving vehicle moved on at its box's velocity, by whole cells, to every horizon; the region
-    moved is the box widened by half a cell's diagonal and stretched by the smear of the fused keyframes. The best
-    a forecast could do from the present knowing every speed (new walls coming into view are still missed)."""
+    moved is the box widened by half a cell's diagonal and stretched by the smear of the fused keyframes. What a
+    forecast that knew every speed could make of the present; not an upper bound: its whole-cell shifts and widened
+    regions can score below the present held still in the band (and new walls coming into view are missed)."""
     present = data["occupancy"][:, 0]  # (S, D, H, W)
     T = data["occupancy"].shape[1]
     cells, grow, smear = cell_geometry(cfg)  # (H, W, 2), m, s
@@ -2399,20 +2400,29 @@ def moved_present(data, cfg: Config):
     return out
 
 
-def motion_slope(occupancy, data, cfg: Config):
+def stays_in_grid(box, t, stretch, cfg: Config):
+    """Whether the footprint of a box (x, y, z, length, width, height, yaw, vx, vy), moved on for t seconds at its
+    velocity and stretched by `stretch` m at its front and back, lies inside the grid."""
+    centre = box[:2] + box[7:9] * t
+    c = abs(math.cos(box[6]))
+    s = abs(math.sin(box[6]))
+    half = np.array([c, s]) * (box[3] / 2 + stretch) + np.array([s, c]) * box[4] / 2  # its extent along x and y
+    return bool(np.all(centre - half >= cfg.pc_range[:2]) and np.all(centre + half <= cfg.pc_range[3:5]))
+
+
+def motion_pairs(occupancy, data, cfg: Config):
     """What a forecast (S, T, D, H, W), probabilities or bool, knows of the cars' speeds, measured the same way
-    for any model: per horizon k, over every moving vehicle of data's boxes, the least-squares slope of the
-    forecast's displacement on the true one, |v| k dt. The forecast's displacement is that of the centroid,
-    along the car's velocity, of its mass (the occupancy above the ground, summed over height) in one window, the
-    same now and at k: the car's lane, centred on the car now and reaching FOLLOW_SPEED m per second of the
-    horizon and of the fusion's smear each way. 1: every car moved as far as it goes; 0: nothing known of the
-    speeds (held still, or spread evenly both ways). The oracle scores below 1: other cars of the lane, and those
-    that drive into the window, move too, and its shifts are whole cells. Returns [nan, slope at +1, ...]; nan
-    where fewer than two moving cars have mass at both times."""
+    for any model: per horizon k, for every moving vehicle of data's boxes, its true displacement |v| k dt and the
+    forecast's, m. The forecast's displacement is that of the centroid, along the car's velocity, of its mass (the
+    occupancy above the ground, summed over height) in one window, the same now and at k: the car's lane, centred
+    on the car now and reaching FOLLOW_SPEED m per second of the horizon and of the fusion's smear each way. Only
+    the cars whose box (and smear) stays inside the grid, now and at k, count: one that leaves it would seem to
+    slow down; and only where the window holds mass at both times. Returns per horizon an array (P, 2): true,
+    forecast (horizon 0's is empty)."""
     mass = occupancy[:, :, cfg.ground_layer + 1 :].sum(2)  # (S, T, H, W)
     T = mass.shape[1]
     cells, grow, smear = cell_geometry(cfg)  # (H, W, 2), m, s
-    pairs = [[] for _ in range(T)]  # per horizon, (true, forecast) displacements in m
+    pairs = [[] for _ in range(T)]
     for s, boxes in enumerate(data["boxes"]):
         for box in moving_boxes(boxes):
             speed = math.hypot(box[7], box[8])
@@ -2421,6 +2431,8 @@ def motion_slope(occupancy, data, cfg: Config):
             lane = abs(rel @ [-box[8], box[7]] / speed) <= box[4] / 2 + grow  # (H, W): m across it, in its width
             for k in range(1, T):
                 t = k * cfg.keyframe_dt
+                if not (stays_in_grid(box, 0.0, speed * smear, cfg) and stays_in_grid(box, t, speed * smear, cfg)):
+                    continue
                 window = lane & (abs(along) <= box[3] / 2 + grow + FOLLOW_SPEED * (t + smear))  # (H, W)
                 now = mass[s, 0] * window
                 then = mass[s, k] * window
@@ -2428,9 +2440,16 @@ def motion_slope(occupancy, data, cfg: Config):
                     start = (now * along).sum() / now.sum()
                     end = (then * along).sum() / then.sum()
                     pairs[k].append((speed * t, end - start))
-    slopes = []  # per horizon, of the least-squares line through its pairs; nan without two distinct true ones
-    for p in pairs:
-        xy = np.array(p).reshape(-1, 2)  # (P, 2): true, forecast
+    return [np.array(p).reshape(-1, 2) for p in pairs]
+
+
+def motion_slope(occupancy, data, cfg: Config):
+    """Per horizon, the least-squares slope of motion_pairs' forecast displacement on the true one: 1 when every
+    car moved as far as it goes; 0 when nothing is known of the speeds (held still, or spread evenly both ways).
+    The oracle scores below 1: other cars of the lane, and those that drive into the window, move too, and its
+    shifts are whole cells. [nan, slope at +1, ...]; nan without two distinct true displacements."""
+    slopes = []
+    for xy in motion_pairs(occupancy, data, cfg):  # (P, 2): true, forecast
         slopes.append(float(np.polyfit(*xy.T, 1)[0]) if len(np.unique(xy[:, 0])) > 1 else math.nan)
     return slopes
 
@@ -2925,6 +2944,7 @@ def judge(claims, runs, cfg: Config):
         metric, k = a[3:]
         values = np.array([[rows[e[:3]][metric] for rows in runs] for e in (a, b)], float)  # (2, seeds, ...)
         values = values if k is None else values[..., k]  # (2, seeds)
+        values = values[:, np.isfinite(values).all(0)]  # the seeds that score both (a slope is nan without cars)
         d = (values[0] - values[1]) * (-1 if metric in TP_ERRORS else 1)  # > 0 where a is better (errors: lower)
         diff = float(d.mean())
         se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
@@ -2961,8 +2981,8 @@ def verdict_text(claim):
     words = VERDICT_WORDS[claim["verdict"]].format(claim["arm"])
     if se is None:
         return f"{d:+.3f}: {words}"
-    ratio = d / se if se else math.inf
-    return f"{d:+.3f} ± {se:.3f}, {ratio:+.2f} s.e., {claim['seeds']} seeds: {words}"
+    ratio = f", {d / se:+.2f} s.e." if se else ""  # none where every seed gives the same difference
+    return f"{d:+.3f} ± {se:.3f}{ratio}, {claim['seeds']} seeds: {words}"
 
 
 def claim_line(claim):
@@ -3018,7 +3038,7 @@ def print_results(summary, seeds, cfg: Config):
     (per fine-tuning checkpoint, for convergence)."""
     horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, 1 + cfg.future_frames)]
     spread = " ± std" if seeds > 1 else ""
-    print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
+    print(f"\nOn the held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
     print_rows(summary, PER_HORIZON, horizons, seeds)
     band = summary.get(("occupancy", None, FULL))
     if band:
@@ -3069,7 +3089,8 @@ def load_runs(folders):
         runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
         changed = [k for k in FIELDS if k != "seed" and getattr(cfg, k) != getattr(default, k)]
         settings = " ".join(f"{k}={json.dumps(config[k], separators=(',', ':'))}" for k in changed)
-        command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']}"
+        out = os.path.dirname(os.path.dirname(path))
+        command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']} --out {out}"
         command += f" --set {settings}" * bool(changed)
         found.setdefault(res["experiment"], []).append((command, cfg, runs))
     return found
@@ -3080,16 +3101,27 @@ def markdown_row(cells):
     return f"| {' | '.join(cells)} |"
 
 
+def pooled_claims(folders):
+    """{experiment: [(a, b, claim)]}: each claim's entries a and b (task, label fraction, arm, metric, index) and
+    the claim judged over the seeds of every results file of FOLDER/*/results.json together (load_runs)."""
+    out = {}
+    for name, sets in load_runs(folders).items():
+        cfg = sets[0][1]
+        claims = experiment_claims(name, cfg)
+        judged = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
+        out[name] = [(a, b, c) for (a, b, _), c in zip(claims, judged)]
+    return out
+
+
 def results_table(folders):
     """The results document, markdown, from FOLDER/*/results.json of every folder: the headline claims judged over
     the seeds of every file together, then each experiment's claims judged at each file's seeds and pooled."""
-    pooled = {}  # experiment -> its claims judged over the seeds of every file
+    pooled = {name: [c for *_, c in judged] for name, judged in pooled_claims(folders).items()}
     sections = []  # the lines of each experiment's section
     for name, sets in load_runs(folders).items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
         by_set = {command: judge(claims, runs, cfg) for command, _, runs in sets}
-        pooled[name] = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
         sections += ["", f"## `{name}`", ""] + [f"- set {i}: `python uniworld.py {s}`" for i, s in enumerate(by_set, 1)]
         header = ["claim", "the paper"] + [f"set {i}" for i in range(1, len(by_set) + 1)] + ["pooled"]
         sections += ["", markdown_row(header), markdown_row(["---"] * len(header))]
