@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import datetime
 import functools
 import glob
 import hashlib
@@ -191,7 +192,7 @@ class Config:
     @property
     def feature_size(self):
         """(h, w) of the image feature map."""
-        return self.image_size[0] // FEATURE_STRIDE, self.image_size[1] // FEATURE_STRIDE
+        return tuple(n // FEATURE_STRIDE for n in self.image_size)
 
     @property
     def bev_channels(self):
@@ -301,24 +302,27 @@ def make_scene(cfg: Config, seed):
     t0 = -4 * cfg.keyframe_dt
     t1 = (cfg.keyframes_per_scene + cfg.future_frames + 2) * cfg.keyframe_dt
     for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
+        facing = (side > 0) * math.pi  # the yaw of a car to the road: cars face their traffic (right-hand traffic)
         parking = rng.random() < 0.6
-        road_edge.append(lanes * width + parking * PARKING_WIDTH)
-        sidewalk_edge.append(road_edge[-1] + rng.uniform(2.0, 4.0))
+        road = lanes * width + parking * PARKING_WIDTH  # |l| where this side's road ends
+        sidewalk = road + rng.uniform(2.0, 4.0)  # and its sidewalk
+        road_edge.append(road)
+        sidewalk_edge.append(sidewalk)
         s = start
         while s < end:  # a row of buildings behind the sidewalk and some grass
             length = rng.uniform(6, 15)
             depth = rng.uniform(6, 12)
             height = rng.uniform(4, 12)
-            setback = sidewalk_edge[-1] + rng.uniform(0.5, 4.0)
+            setback = sidewalk + rng.uniform(0.5, 4.0)
             color = FACADES[rng.integers(5)] * rng.uniform(0.8, 1.1)
             add(s + length / 2, side * (setback + depth / 2), (length, depth, height), color, BUILDING)
             s += length + rng.uniform(0.5, 5)
         for s in np.arange(start, end, CAR_SIZE[0] + 3.5) + rng.uniform(0, 3):  # parked cars face their traffic
             if parking and rng.random() < 0.6:
-                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, yaw=(side > 0) * math.pi)
+                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, facing)
         s = start + rng.uniform(0, 10)
         while s < end:  # trees on the sidewalk: a trunk box and a crown sphere
-            l = side * (road_edge[-1] + (sidewalk_edge[-1] - road_edge[-1]) * rng.uniform(0.5, 0.85))
+            l = side * (road + (sidewalk - road) * rng.uniform(0.5, 0.85))
             trees.append((s, l, rng.uniform(1.0, 1.6)))
             add(s, l, (0.35, 0.35, 2.4), (0.40, 0.28, 0.18), VEGETATION)
             s += rng.uniform(7, 16)
@@ -328,37 +332,41 @@ def make_scene(cfg: Config, seed):
             ego = side < 0 and i == ego_index
             anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), draw_speed(direction))
             if not ego:
-                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, anchor[1])
+                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, facing, anchor[1])
             for step in (1, -1):
                 s, v = anchor
                 while start < s < end:
                     v_next = draw_speed(direction)
-                    rear, front = (v, v_next) if step > 0 else (v_next, v)  # the gap s_front - s_rear shrinks by
-                    closing = max((rear - front) * t1, (rear - front) * t0)  # at most this much within [t0, t1]
+                    shrink = step * (v - v_next)  # how fast the gap s_front - s_rear shrinks: v_rear - v_front
+                    closing = max(shrink * t1, shrink * t0)  # the most it shrinks by within [t0, t1]
                     s = s + step * (CAR_SIZE[0] + CAR_GAP + closing + rng.exponential(8.0))
                     v = v_next
                     if start < s < end:
-                        add(s, l, CAR_SIZE, paint(), VEHICLE, (direction < 0) * math.pi, v)
-    b = np.array(boxes, float)
-    t = np.array(trees)
-    s, l = b[:, 0], b[:, 1]
-    size = b[:, 2:5]
-    yaw_to_road = b[:, 5]
-    speed = b[:, 6]
-    color = b[:, 7:10]
-    cls = b[:, 10]
+                        add(s, l, CAR_SIZE, paint(), VEHICLE, facing, v)
+    b = np.array(boxes, float)  # (J, 11), the columns of `boxes`
+    t = np.array(trees)  # (Q, 3)
     yaw = rng.uniform(-math.pi, math.pi)  # where the street lies in the world
     origin = rng.uniform(-100, 100, 2)
-    centre = np.column_stack([origin + rotate_yaw(np.stack([s, l], -1), yaw), size[:, 2] / 2])  # on the ground
-    velocity = rotate_yaw(np.stack([speed, np.zeros_like(speed)], -1), yaw)
-    boxes = dict(box_center=centre, box_half=size / 2, box_yaw=yaw + yaw_to_road, box_velocity=velocity)
-    boxes.update(box_color=np.clip(color, 0, 1), box_class=cls.astype(int))
-    crowns = dict(sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]))
-    crowns.update(sphere_radius=t[:, 2], sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)))
-    weave = (rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi))
-    ego = dict(ego_speed=ego_speed, ego_lane=-(ego_index + 0.5) * width, weave=weave)
-    street = dict(lanes=int(lanes), lane_width=width, road_edge=tuple(road_edge), sidewalk_edge=tuple(sidewalk_edge))
-    return Scene(road_origin=origin, road_yaw=yaw, **boxes, **crowns, **ego, **street)
+    return Scene(  # the keywords in the order of the fields, which is also the order of the random draws
+        road_origin=origin,
+        road_yaw=yaw,
+        box_center=np.column_stack([origin + rotate_yaw(b[:, :2], yaw), b[:, 4] / 2]),  # on the ground
+        box_half=b[:, 2:5] / 2,
+        box_yaw=yaw + b[:, 5],  # + the yaw to the road
+        box_velocity=rotate_yaw(np.column_stack([b[:, 6], np.zeros(len(b))]), yaw),  # from the speed along s
+        box_color=np.clip(b[:, 7:10], 0, 1),
+        box_class=b[:, 10].astype(int),
+        sphere_center=np.column_stack([origin + rotate_yaw(t[:, :2], yaw), 2.4 + 0.5 * t[:, 2]]),
+        sphere_radius=t[:, 2],
+        sphere_color=np.array([0.15, 0.45, 0.15]) * rng.uniform(0.7, 1.2, (len(t), 1)),
+        ego_speed=ego_speed,
+        ego_lane=-(ego_index + 0.5) * width,
+        weave=(rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi)),
+        lanes=int(lanes),
+        lane_width=width,
+        road_edge=tuple(road_edge),
+        sidewalk_edge=tuple(sidewalk_edge),
+    )
 
 
 def ego_pose(scene: Scene, t):
@@ -369,8 +377,9 @@ def ego_pose(scene: Scene, t):
     l = scene.ego_lane + amp * math.sin(omega * t + phase)
     dl_dt = amp * omega * math.cos(omega * t + phase)
     yaw = scene.road_yaw + math.atan2(dl_dt, scene.ego_speed)
+    cos, sin = math.cos(yaw), math.sin(yaw)
     pose = np.eye(4)
-    pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    pose[:2, :2] = [[cos, -sin], [sin, cos]]
     pose[:2, 3] = road_to_world(scene, s, l)
     return pose
 
@@ -407,13 +416,15 @@ def _in_cone(origin, dirs, centers, radii):
     rel = centers - origin
     axis = unit.mean(0)
     dist = np.linalg.norm(rel, axis=1)
-    if np.linalg.norm(axis) < 0.5:  # rays all around: cull by distance only
-        return dist < CULL_RADIUS + radii
-    axis /= np.linalg.norm(axis)
+    near = dist < CULL_RADIUS + radii
+    length = np.linalg.norm(axis)
+    if length < 0.5:  # rays all around: cull by distance only
+        return near
+    axis /= length
     half_angle = np.arccos(np.clip(unit @ axis, -1, 1)).max()
     angle = np.arccos(np.clip(rel @ axis / np.maximum(dist, 1e-9), -1, 1))
     slack = np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1))
-    return (dist < CULL_RADIUS + radii) & ((angle - slack < half_angle) | (dist <= radii))
+    return near & ((angle - slack < half_angle) | (dist <= radii))
 
 
 def cast_rays(scene: Scene, t, origin, dirs):
@@ -427,15 +438,15 @@ def cast_rays(scene: Scene, t, origin, dirs):
     R = len(dirs)
     with np.errstate(divide="ignore", invalid="ignore"):
         ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)  # the plane z = 0
-    hit = dict(s=ground, cls=np.zeros(R, int), normal=np.tile([0.0, 0.0, 1.0], (R, 1)), color=np.zeros((R, 3)))
-    hit["box"] = np.full(R, -1)
+    normal = np.tile([0.0, 0.0, 1.0], (R, 1))
+    hit = dict(s=ground, cls=np.zeros(R, int), normal=normal, color=np.zeros((R, 3)), box=np.full(R, -1))
     _hit_boxes(scene, t, origin, dirs, hit)
     _hit_spheres(scene, origin, dirs, hit)
     on_ground = np.isfinite(hit["s"]) & (hit["cls"] == 0)
-    p = origin + hit["s"][on_ground, None] * dirs[on_ground]
-    hit["cls"][on_ground] = ground_class(scene, p[:, :2])
-    hit["color"][on_ground] = _ground_texture(scene, p[:, :2], hit["cls"][on_ground])
-    return hit["s"], hit["cls"], hit["normal"], hit["color"], hit["box"]
+    xy = (origin + hit["s"][on_ground, None] * dirs[on_ground])[:, :2]
+    hit["cls"][on_ground] = ground_class(scene, xy)
+    hit["color"][on_ground] = _ground_texture(scene, xy, hit["cls"][on_ground])
+    return tuple(hit.values())  # s, cls, normal, color, box
 
 
 def _hit_boxes(scene: Scene, t, origin, dirs, hit):
@@ -457,19 +468,19 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     s_in, s_out = enter.max(0), np.maximum(s1, s2).min(0)  # (R, J'): where the ray enters and leaves the box
     s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
     k = s_in.argmin(1)  # the nearest box of every ray
-    s = s_in[np.arange(len(dirs)), k]
+    s = s_in.min(1)
     r = np.nonzero(s < hit["s"])[0]  # the rays whose nearest hit so far is this box
     k = k[r]
     d_hit = d_loc[:, r, k].T  # (R', 3) local directions
     axis = enter[:, r, k].argmax(0)  # the face the ray entered by
-    n_loc = np.zeros((len(r), 3))
-    n_loc[np.arange(len(r)), axis] = -np.sign(d_hit[np.arange(len(r)), axis])
+    n_loc = np.where(np.arange(3) == axis[:, None], -np.sign(d_hit), 0.0)  # (R', 3): that face's normal, local
+    j = near[k]  # the boxes hit, as indices into the scene's
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
     hit["s"][r] = s[r]
-    hit["cls"][r] = scene.box_class[near[k]]
-    hit["box"][r] = near[k]
+    hit["cls"][r] = scene.box_class[j]
+    hit["box"][r] = j
     p_loc = o_loc[k] + s[r, None] * d_hit
-    hit["color"][r] = _box_texture(scene.box_color[near[k]], scene.box_class[near[k]], n_loc, p_loc, half[k])
+    hit["color"][r] = _box_texture(scene.box_color[j], scene.box_class[j], n_loc, p_loc, half[k])
 
 
 def _hit_spheres(scene: Scene, origin, dirs, hit):
@@ -486,15 +497,16 @@ def _hit_spheres(scene: Scene, origin, dirs, hit):
     s = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
     s = np.where(s > 0, s, np.inf)
     k = s.argmin(1)
-    s = s[np.arange(len(dirs)), k]
-    r = s < hit["s"]
+    s = s.min(1)
+    r = s < hit["s"]  # the rays whose nearest hit so far is this sphere
+    k = k[r]
     p = origin + s[r, None] * dirs[r]
-    hit["normal"][r] = (p - c[k[r]]) / rad[k[r], None]
+    hit["normal"][r] = (p - c[k]) / rad[k, None]
     hit["s"][r] = s[r]
     hit["cls"][r] = VEGETATION
     hit["box"][r] = -1
     leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
-    hit["color"][r] = scene.sphere_color[near][k[r]] * leaf[:, None]
+    hit["color"][r] = scene.sphere_color[near][k] * leaf[:, None]
 
 
 def _box_texture(base, cls, n_loc, p_loc, half):
@@ -515,7 +527,7 @@ def _box_texture(base, cls, n_loc, p_loc, half):
 
 def _ground_texture(scene, xy, cls):
     s, l = world_to_road(scene, xy)
-    col = CLASS_COLORS[cls].copy()
+    col = CLASS_COLORS[cls]  # (R', 3), a copy (fancy indexing)
     k = np.round(np.abs(l) / scene.lane_width)  # the nearest lane boundary: 0 the centre line, `lanes` the edge line
     dashed = (k < scene.lanes) & (s % 6.0 < 3.0) | (k == scene.lanes)
     on_line = (np.abs(np.abs(l) - k * scene.lane_width) < 0.12) & dashed
@@ -531,18 +543,19 @@ def camera_rig(cfg: Config):
 
     Returns intrinsics (N, 3, 3), cam2ego (N, 4, 4) and the names (N,).
     """
-    rig = [  # name, x, y, z in the ego frame (m), yaw (deg), horizontal fov (deg)
-        ("front", 1.5, 0.0, 1.5, 0.0, cfg.camera_fov),
-        ("front_right", 1.3, -0.5, 1.5, -55.0, cfg.camera_fov),
-        ("front_left", 1.3, 0.5, 1.5, 55.0, cfg.camera_fov),
-        ("back", -1.0, 0.0, 1.5, 180.0, cfg.back_camera_fov),
-        ("back_left", -0.6, 0.5, 1.5, 110.0, cfg.camera_fov),
-        ("back_right", -0.6, -0.5, 1.5, -110.0, cfg.camera_fov),
+    rig = [  # name, x, y, z in the ego frame (m), yaw (deg)
+        ("front", 1.5, 0.0, 1.5, 0.0),
+        ("front_right", 1.3, -0.5, 1.5, -55.0),
+        ("front_left", 1.3, 0.5, 1.5, 55.0),
+        ("back", -1.0, 0.0, 1.5, 180.0),
+        ("back_left", -0.6, 0.5, 1.5, 110.0),
+        ("back_right", -0.6, -0.5, 1.5, -110.0),
     ]
     hgt, wid = cfg.image_size
     intrinsics = np.zeros((6, 3, 3))
     cam2ego = np.tile(np.eye(4), (6, 1, 1))
-    for i, (_, x, y, z, yaw, fov) in enumerate(rig):
+    for i, (name, x, y, z, yaw) in enumerate(rig):
+        fov = cfg.back_camera_fov if name == "back" else cfg.camera_fov  # horizontal, degrees
         f = (wid / 2) / math.tan(math.radians(fov) / 2)  # the image spans u in [-0.5, wid - 0.5]
         intrinsics[i] = [[f, 0, (wid - 1) / 2], [0, f, (hgt - 1) / 2], [0, 0, 1]]
         c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
@@ -557,7 +570,7 @@ LIDAR_HEIGHT = 1.8  # m, the LiDAR spins on the roof at ego (0, 0, 1.8)
 
 def lidar_dirs(cfg: Config):
     """Unit beam directions (beams * azimuths, 3) in the ego frame."""
-    el = np.radians(np.linspace(cfg.lidar_elevation[0], cfg.lidar_elevation[1], cfg.lidar_beams))
+    el = np.radians(np.linspace(*cfg.lidar_elevation, cfg.lidar_beams))
     # half a step off the ego axes: a return at exactly x = 0 or y = 0 would lie on a voxel boundary, where the
     # last bit of floating point (which differs between CPUs) picks its voxel
     az = (np.arange(cfg.lidar_azimuths) + 0.5) * (2 * math.pi / cfg.lidar_azimuths)
@@ -572,7 +585,7 @@ def lidar_cast(scene: Scene, t, cfg: Config):
     ground and tree crowns)."""
     pose = ego_pose(scene, t)
     d_ego = lidar_dirs(cfg)
-    origin = pose[:3, :3] @ [0, 0, LIDAR_HEIGHT] + pose[:3, 3]
+    origin = transform(pose, [0, 0, LIDAR_HEIGHT])
     dist = np.empty(len(d_ego))
     cls = np.empty(len(d_ego), int)
     box = np.empty(len(d_ego), int)
@@ -586,9 +599,9 @@ def lidar_cast(scene: Scene, t, cfg: Config):
 
 def lidar_returns(ranges, cls, box, cfg: Config):
     """The returns of a lidar_cast: points (P, 3) in the ego frame, their class ids (P,) and box indices (P,)."""
-    hit = np.isfinite(ranges.ravel())
-    points = lidar_dirs(cfg)[hit] * ranges.ravel()[hit, None] + [0, 0, LIDAR_HEIGHT]
-    return points, cls.ravel()[hit], box.ravel()[hit]
+    hit = np.isfinite(ranges)  # (beams, azimuths)
+    points = lidar_dirs(cfg)[hit.ravel()] * ranges[hit, None] + [0, 0, LIDAR_HEIGHT]
+    return points, cls[hit], box[hit]
 
 
 def lidar_sweep(scene: Scene, t, cfg: Config):
@@ -610,23 +623,28 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
     intrinsics, cam2ego, _ = camera_rig(cfg)
     pose = ego_pose(scene, t)
     hgt, wid = cfg.image_size
-    v, u = np.meshgrid(np.arange(hgt), np.arange(wid), indexing="ij")
+    v, u = np.indices((hgt, wid))
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
     images = []
     depth = []
-    for i in range(len(intrinsics)):
-        cam2world = pose @ cam2ego[i]
-        d = (pix @ np.linalg.inv(intrinsics[i]).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
+    for intr, c2e in zip(intrinsics, cam2ego):
+        cam2world = pose @ c2e
+        d = (pix @ np.linalg.inv(intr).T) @ cam2world[:3, :3].T  # (Hi*Wi, 3), camera-z component 1
         z, _, normal, color, _ = cast_rays(scene, t, cam2world[:3, 3], d)
         length = np.linalg.norm(d, axis=1)  # metres per unit of depth along each ray
         light = 0.45 + 0.55 * np.clip(normal @ SUN, 0, 1)
-        fog = np.exp(-np.where(np.isfinite(z), z * length, np.inf) / 60.0)[:, None]
+        fog = np.exp(-z * length / 60.0)[:, None]  # 0 where nothing is hit (z = inf): all sky there
         sky = SKY * (1.0 - 0.25 * np.clip(-d[:, 2:3] / length[:, None], -1, 1))
-        rgb = np.where(np.isfinite(z)[:, None], (color * light[:, None]) * fog + sky * (1 - fog), sky)
+        rgb = (color * light[:, None]) * fog + sky * (1 - fog)
         images.append(rgb.reshape(hgt, wid, 3).transpose(2, 0, 1))
         depth.append(z.reshape(hgt, wid))
-    frame = dict(intrinsics=intrinsics.astype(np.float32), cam2ego=cam2ego.astype(np.float32), ego2world=pose)
-    frame.update(images=np.clip(np.stack(images), 0, 1).astype(np.float32), depth=np.stack(depth).astype(np.float32))
+    frame = dict(
+        intrinsics=intrinsics.astype(np.float32),
+        cam2ego=cam2ego.astype(np.float32),
+        ego2world=pose,
+        images=np.clip(np.stack(images), 0, 1).astype(np.float32),
+        depth=np.stack(depth).astype(np.float32),
+    )
     if lidar:
         points, frame["lidar_labels"], _ = lidar_sweep(scene, t, cfg)
         frame["lidar"] = points.astype(np.float32)
@@ -644,17 +662,6 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
 # standing in for human annotation.
 
 
-def cached_sweep(scene: Scene, sweep, cfg: Config, cache):
-    """LiDAR sweep number `sweep` (at t = sweep * keyframe_dt / (sweeps_between + 1)), cast once per cache: its
-    returns in the world frame, their class ids and box indices."""
-    if sweep not in cache:
-        t = sweep * cfg.keyframe_dt / (cfg.sweeps_between + 1)
-        points, cls, box = lidar_sweep(scene, t, cfg)
-        pose = ego_pose(scene, t)
-        cache[sweep] = (transform(pose, points), cls, box)  # ego(t) -> world
-    return cache[sweep]
-
-
 def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, cache=None, with_labels=False):
     """LiDAR of `num_keyframes` keyframes centred on keyframe kf, plus the sweeps
     between them, in the ego frame of keyframe `ego_kf` (default kf). With
@@ -667,7 +674,7 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     n = cfg.fused_keyframes if num_keyframes is None else num_keyframes
     if n < 1 or n % 2 == 0:
         raise ValueError(f"num_keyframes = {n}: must be odd and >= 1 (a window centred on keyframe kf)")
-    half = (n - 1) // 2  # keyframes on either side of kf
+    half = n // 2  # keyframes on either side of kf
     per = cfg.sweeps_between + 1  # sweeps per keyframe interval
     cache = {} if cache is None else cache
     world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
@@ -675,7 +682,10 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     labels = []
     for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
         t = sweep * cfg.keyframe_dt / per
-        world, c, box = cached_sweep(scene, sweep, cfg, cache)
+        if sweep not in cache:  # cast once per cache: the returns in the world frame, their class ids and boxes
+            returns, c, box = lidar_sweep(scene, t, cfg)
+            cache[sweep] = (transform(ego_pose(scene, t), returns), c, box)  # ego(t) -> world
+        world, c, box = cache[sweep]
         if cfg.move_cars:  # the velocity of the box each point is on (0 for static ones and for the ground)
             v = np.where(box[:, None] >= 0, scene.box_velocity[box], 0.0)
             world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
@@ -701,15 +711,15 @@ def voxel_index(points, cfg: Config):
     D, H, W = cfg.grid_shape
     idx = np.floor((points - cfg.pc_range[:3]) / cfg.voxel_size).astype(np.int64)  # (P, 3) as (ix, iy, iz)
     inside = np.all((idx >= 0) & (idx < [W, H, D]), axis=1)  # floor, not truncation: -0.3 is -1, dropped
-    return (idx[inside, 2], idx[inside, 1], idx[inside, 0]), inside
+    return tuple(idx[inside][:, ::-1].T), inside
 
 
 def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
     """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes kf, kf+1,
     ..., kf+F, every one in the ego frame of keyframe kf."""
     cache = {} if cache is None else cache
-    frames = [fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache) for k in range(1 + cfg.future_frames)]
-    return np.stack([voxelize(points, cfg) for points in frames])
+    horizons = range(1 + cfg.future_frames)  # k = 0 (now), 1, ..., F
+    return np.stack([voxelize(fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache), cfg) for k in horizons])
 
 
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
@@ -717,11 +727,8 @@ MOVING_MARGIN = 2  # voxels of free space around moving objects counted by movin
 
 def voxel_centers(cfg: Config):
     """Ego-frame centre of every voxel, (D, H, W, 3) as (x, y, z)."""
-    D, H, W = cfg.grid_shape
-    lo = np.array(cfg.pc_range[:3])
-    size = np.array(cfg.voxel_size)
-    iz, iy, ix = np.meshgrid(np.arange(D), np.arange(H), np.arange(W), indexing="ij")
-    return lo + (np.stack([ix, iy, iz], -1) + 0.5) * size
+    index = np.stack(np.indices(cfg.grid_shape)[::-1], -1)  # (D, H, W, 3): every voxel's (ix, iy, iz)
+    return np.add(cfg.pc_range[:3], (index + 0.5) * cfg.voxel_size)
 
 
 def box_ids(scene: Scene, t, points, keep):
@@ -766,7 +773,8 @@ def label_grid(scene: Scene, t, ego2world, cfg: Config, moving_only=False):
 def semantic_targets(scene: Scene, kf, cfg: Config):
     """Dense semantic occupancy (D, H, W) of keyframe kf, class ids in the ego
     frame: the "human annotation" a labelled dataset would provide."""
-    return label_grid(scene, kf * cfg.keyframe_dt, ego_pose(scene, kf * cfg.keyframe_dt), cfg)
+    t = kf * cfg.keyframe_dt
+    return label_grid(scene, t, ego_pose(scene, t), cfg)
 
 
 def moving_masks(scene: Scene, kf, cfg: Config):
@@ -797,9 +805,9 @@ def vehicle_boxes(scene: Scene, kf, cfg: Config):
     """Vehicles whose centre lies in the grid at keyframe kf, in its ego frame:
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
-    pose = ego_pose(scene, kf * cfg.keyframe_dt)
-    world = (boxes_at(scene, kf * cfg.keyframe_dt), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
-    return ego_boxes(pose, *world, scene.box_class == VEHICLE, cfg)
+    t = kf * cfg.keyframe_dt
+    world = (boxes_at(scene, t), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
+    return ego_boxes(ego_pose(scene, t), *world, scene.box_class == VEHICLE, cfg)
 
 
 def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
@@ -807,8 +815,7 @@ def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
     centre lies in the grid, in the ego frame: (M, 9) as (x, y, z, length, width, height, yaw, vx, vy)."""
     world2ego = np.linalg.inv(ego2world)
     c = transform(world2ego, center)
-    x0, y0, _, x1, y1, _ = cfg.pc_range
-    keep = keep & (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)
+    keep = keep & np.all((c[:, :2] >= cfg.pc_range[:2]) & (c[:, :2] < cfg.pc_range[3:5]), axis=1)
     ego_yaw = math.atan2(ego2world[1, 0], ego2world[0, 0])
     yaw = (yaw[keep] - ego_yaw + math.pi) % (2 * math.pi) - math.pi
     vel = velocity[keep] @ world2ego[:2, :2].T
@@ -833,17 +840,16 @@ def depth_targets(points, intrinsics, cam2ego, cfg: Config):
     s j + s - 1/2) (s = FEATURE_STRIDE, pixel centres at integers)."""
     h, w = cfg.feature_size
     d0, _, step = cfg.depth_bins
-    out = np.full((len(intrinsics), h * w), np.inf)
+    out = np.full((len(intrinsics), h, w), np.inf)
     for n, (intr, c2e) in enumerate(zip(intrinsics, cam2ego)):
         p = (points - c2e[:3, 3]) @ c2e[:3, :3]  # (P, 3) in the camera frame: R^T (p - t)
         p = p[p[:, 2] > 1e-3]
-        u, v = (p @ intr.T)[:, :2].T / p[:, 2]
-        j = np.floor((u + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell of each pixel
-        i = np.floor((v + 0.5) / FEATURE_STRIDE).astype(int)
+        pixels = (p @ intr.T)[:, :2].T / p[:, 2]  # (2, P): (u, v) of each point
+        j, i = np.floor((pixels + 0.5) / FEATURE_STRIDE).astype(int)  # the feature cell (column, row) of each pixel
         inside = (j >= 0) & (j < w) & (i >= 0) & (i < h)
-        np.minimum.at(out[n], i[inside] * w + j[inside], p[inside, 2])  # the nearest return of every cell
+        np.minimum.at(out[n], (i[inside], j[inside]), p[inside, 2])  # the nearest return of every cell
     bins = np.floor((out - d0) / step)
-    return np.where((bins >= 0) & (bins < cfg.num_depth_bins), bins, -1).reshape(-1, h, w).astype(np.int8)
+    return np.where((bins >= 0) & (bins < cfg.num_depth_bins), bins, -1).astype(np.int8)
 
 
 # ---- 5. Datasets ------------------------------------------------------------
@@ -893,17 +899,23 @@ def scene_samples(cfg: Config, seed, labels=LABELS):
             return depth_targets(own_sweep, frames[kf]["intrinsics"], frames[kf]["cam2ego"], cfg)
         raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
 
-    out = {}
+    samples = []
     for kf in range(cfg.keyframes_per_scene):
+        now = frames[kf]
         images = np.stack([frames[kf - j]["images"] for j in range(h, -1, -1)])  # (1 + h, N, 3, Hi, Wi), oldest first
-        world2now = np.linalg.inv(frames[kf]["ego2world"])
+        world2now = np.linalg.inv(now["ego2world"])
         past2now = np.array([world2now @ frames[kf - j]["ego2world"] for j in range(h, 0, -1)]).reshape(h, 4, 4)
-        sample = dict(images=np.round(images * 255).astype(np.uint8), past2now=past2now.astype(np.float32))
-        sample.update(intrinsics=frames[kf]["intrinsics"], cam2ego=frames[kf]["cam2ego"], scene=seed, keyframe=kf)
-        sample.update({name: label(name, kf) for name in labels})
-        for k, v in sample.items():
-            out.setdefault(k, []).append(v)
-    return {k: np.stack(v) for k, v in out.items()}
+        sample = dict(
+            images=np.round(images * 255).astype(np.uint8),
+            past2now=past2now.astype(np.float32),
+            intrinsics=now["intrinsics"],
+            cam2ego=now["cam2ego"],
+            scene=seed,
+            keyframe=kf,
+            **{name: label(name, kf) for name in labels},
+        )
+        samples.append(sample)
+    return {k: np.stack([sample[k] for sample in samples]) for k in samples[0]}
 
 
 def pad_boxes(boxes):
@@ -916,7 +928,9 @@ def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0, make=scene_sampl
     """The samples of all scenes in `seeds`, concatenated (see scene_samples; `make` reads one scene, by seed or,
     for nuScenes, by name; a scene without samples is {}). workers > 1 makes scenes in parallel processes (same
     result)."""
-    seeds = list(seeds)
+    rank, world = distributed()
+    every = list(seeds)
+    seeds = every[rank::world]  # under torchrun each rank makes its share; all gather them below
     if workers > 1 and len(seeds) > 1:
         import multiprocessing
 
@@ -925,6 +939,10 @@ def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0, make=scene_sampl
             parts = pool.starmap(make, [(cfg, s, labels) for s in seeds])
     else:
         parts = [make(cfg, s, labels) for s in seeds]
+    if world > 1:
+        shares = [None] * world
+        torch.distributed.all_gather_object(shares, parts)
+        parts = [shares[i % world][i // world] for i in range(len(every))]  # back in the order of the seeds
     parts = [p for p in parts if p]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
 
@@ -962,10 +980,10 @@ def make_data_tiny(path, cfg=None):
     cfg = cfg or Config()
     data = build_dataset(cfg, TINY_SEEDS)
     frames = [render_frame(make_scene(cfg, int(s)), int(kf), cfg) for s, kf in zip(data["scene"], data["keyframe"])]
-    data.update({k: np.stack([f[k] for f in frames]) for k in ("depth", "ego2world")})
-    data.update({k: np.concatenate([f[k] for f in frames]) for k in ("lidar", "lidar_labels")})
-    data["depth"] = data["depth"].astype(np.float16)
-    data["lidar_labels"] = data["lidar_labels"].astype(np.int8)
+    data["depth"] = np.stack([f["depth"] for f in frames]).astype(np.float16)
+    data["ego2world"] = np.stack([f["ego2world"] for f in frames])
+    data["lidar"] = np.concatenate([f["lidar"] for f in frames])
+    data["lidar_labels"] = np.concatenate([f["lidar_labels"] for f in frames]).astype(np.int8)
     data["lidar_count"] = np.array([len(f["lidar"]) for f in frames])
     data["config"] = json.dumps({k: getattr(cfg, k) for k in DATA_FIELDS})
     write_atomic(os.path.join(path, "scenes.npz"), lambda p: np.savez_compressed(p, **data))
@@ -981,7 +999,7 @@ def load_data_tiny(path=DATA_TINY):
     file = os.path.join(path, "scenes.npz")
     try:
         with np.load(file) as npz:
-            data = {k: npz[k] for k in npz.files}
+            data = dict(npz)
     except FileNotFoundError:
         raise FileNotFoundError(f"{file} does not exist: {fix}") from None
     except Exception as e:
@@ -1022,10 +1040,17 @@ def to_device(data, idx, device, keys=INPUTS):
 
 NUSCENES_CAMERAS = "CAM_FRONT CAM_FRONT_RIGHT CAM_FRONT_LEFT CAM_BACK CAM_BACK_LEFT CAM_BACK_RIGHT".split()  # the rig's
 # the detection challenge's 5 vehicle classes (bus: two categories); not the emergency vehicles
-NUSCENES_VEHICLES = "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction"
-LIDARSEG_CLASSES = {"flat.driveable_surface": ROAD, "flat.sidewalk": SIDEWALK, "flat.terrain": TERRAIN}
-LIDARSEG_CLASSES.update({"static.manmade": BUILDING, "static.vegetation": VEGETATION})
-LIDARSEG_CLASSES.update(dict.fromkeys(NUSCENES_VEHICLES.split(), VEHICLE))  # lidarseg name -> class; others: dropped
+NUSCENES_VEHICLES = (
+    "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction".split()
+)
+LIDARSEG_CLASSES = {  # lidarseg name -> class; others: dropped
+    "flat.driveable_surface": ROAD,
+    "flat.sidewalk": SIDEWALK,
+    "flat.terrain": TERRAIN,
+    "static.manmade": BUILDING,
+    "static.vegetation": VEGETATION,
+    **dict.fromkeys(NUSCENES_VEHICLES, VEHICLE),
+}
 LABEL_FREE = ("occupancy", "lidar_depth")  # made from the LiDAR alone: all that pre-training may read
 EGO_BODY = (1.0, 2.7)  # half extents (x right, y forward) of the ego car around LIDAR_TOP, m: its returns are dropped
 MOVING_SPEED = 0.3  # m/s: a vehicle faster moves (a guess at parked ones' jitter on nuScenes; toy cars: >= 0.5 or 0)
@@ -1079,15 +1104,19 @@ def nuscenes_split(cfg: Config, pool):
     'labelled' are both the train scenes (of v1.0-mini or v1.0-trainval)."""
     folder = os.path.join(cfg.nuscenes, cfg.version)
     if not os.path.isdir(folder):
-        fix = f"--nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), --version its tables"
-        raise FileNotFoundError(f"{folder}: no such folder; {fix}")
+        raise FileNotFoundError(
+            f"{folder}: no such folder; --nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), "
+            "--version its tables"
+        )
     path = os.path.join(folder, "splits.json")
     if os.path.exists(path):
         return json.load(open(path))[pool]
     val = {"v1.0-mini": MINI_VAL, "v1.0-trainval": VAL_SCENES}.get(cfg.version)
     if val is None:
-        layout = '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
-        raise ValueError(f"{path}: missing, and {cfg.version} has no official split here; write one: {layout}")
+        raise ValueError(
+            f"{path}: missing, and {cfg.version} has no official split here; write one: "
+            '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
+        )
     names = sorted(s["name"] for s in nuscenes_table(cfg.nuscenes, cfg.version, "scene").values())
     return [n for n in names if (n[-4:] in val.split()) == (pool == "eval")]
 
@@ -1116,22 +1145,25 @@ def box_velocity(table, ann, max_time_diff=1.5):
 
 @functools.cache
 def nuscenes_vehicles(root, version):
-    """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order: {sample token: (instance
-    tokens (M,), boxes (M, 9) as (x, y, z, length, width, height, yaw, vx, vy))}. nuScenes gives sizes as (w, l,
-    h); the velocity is box_velocity's, and 0 where that is NaN (as mmdetection3d sets it)."""
+    """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order, as ego_boxes takes world
+    boxes: {sample token: (instance tokens (M,), centres (M, 3), sizes (M, 3) as (length, width, height), yaws
+    (M,), velocities (M, 2))}. nuScenes gives sizes as (w, l, h); the velocity is box_velocity's, and 0 where
+    that is NaN (as mmdetection3d sets it)."""
     table = functools.partial(nuscenes_table, root, version)
     out = {s: ([], []) for s in table("sample")}
     for ann in table("sample_annotation").values():
-        if (
-            table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
-            in NUSCENES_VEHICLES.split()
-        ):
+        category = table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
+        if category in NUSCENES_VEHICLES:
             width, length, height = ann["size"]
             yaw = math.atan2(*quaternion_matrix(ann["rotation"])[[1, 0], 0])  # atan2(R[1, 0], R[0, 0])
             velocity = np.nan_to_num(box_velocity(table, ann)[:2])
-            out[ann["sample_token"]][0].append(ann["instance_token"])
-            out[ann["sample_token"]][1].append([*ann["translation"], length, width, height, yaw, *velocity])
-    return {s: (tokens, np.reshape(boxes, (-1, 9))) for s, (tokens, boxes) in out.items()}
+            tokens, boxes = out[ann["sample_token"]]
+            tokens.append(ann["instance_token"])
+            boxes.append([*ann["translation"], length, width, height, yaw, *velocity])
+    for s, (tokens, boxes) in out.items():
+        boxes = np.reshape(boxes, (-1, 9))  # (M, 9) as (x, y, z, length, width, height, yaw, vx, vy)
+        out[s] = (tokens, boxes[:, :3], boxes[:, 3:6], boxes[:, 6], boxes[:, 7:])
+    return out
 
 
 def nuscenes_samples(cfg: Config, name, labels=LABELS):
@@ -1178,11 +1210,11 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         return path
 
     @functools.cache
-    def image(token):
-        """A camera frame's JPEG (3, Hi, Wi) uint8, resized to image_size."""
+    def image(sample, channel):
+        """A sample's camera frame, its JPEG (3, Hi, Wi) uint8 resized to image_size."""
         from PIL import Image
 
-        with Image.open(file(table("sample_data")[token])) as im:
+        with Image.open(file(keyframe[sample, channel])) as im:
             im.draft("RGB", (wid, hgt))  # a JPEG decodes at 1/2, 1/4 or 1/8 scale where that still covers the size
             return np.asarray(im.convert("RGB").resize((wid, hgt), Image.BILINEAR)).transpose(2, 0, 1)
 
@@ -1197,23 +1229,26 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         """A LIDAR_TOP frame's returns (P, 3) in its sensor frame, less the ego's body, and which of the file's
         points they are (P0,) bool, for lidarseg."""
         points = np.fromfile(file(table("sample_data")[token]), np.float32).reshape(-1, 5)[:, :3]  # x, y, z
-        keep = (np.abs(points[:, 0]) >= EGO_BODY[0]) | (np.abs(points[:, 1]) >= EGO_BODY[1])
+        keep = (np.abs(points[:, :2]) >= EGO_BODY).any(1)  # outside the body's rectangle in x or y
         return points[keep], keep
 
-    def fused(i, ref, half=half):
+    def in_ego(row, i):
+        """A LIDAR_TOP row's returns (P, 3) in the ego frame of keyframe i."""
+        return transform(np.linalg.inv(ego2world[i]) @ sensor2world(row), cloud(row["token"])[0])
+
+    def fused(i, ref):
         """The LiDAR of keyframes i - half .. i + half and every sweep between them, in the ego frame of ref."""
         rows = [lidar[i - half]]
         while rows[-1]["token"] != lidar[i + half]["token"]:
             rows.append(table("sample_data")[rows[-1]["next"]])
-        world2ref = np.linalg.inv(ego2world[ref])
-        return np.concatenate([transform(world2ref @ sensor2world(r), cloud(r["token"])[0]) for r in rows])
+        return np.concatenate([in_ego(r, ref) for r in rows])
 
-    def holding(points, s, moving=False):
-        """The motion id (...) int16 of the vehicle of sample s (a moving one if `moving`) that holds each world
+    def holding(points, k, moving=False):
+        """The motion id (...) int16 of the vehicle of keyframe k (a moving one if `moving`) that holds each world
         point of points (..., 3); 0 where none does."""
-        tokens, boxes = nuscenes_vehicles(cfg.nuscenes, cfg.version)[s]
-        keep = (np.hypot(boxes[:, 7], boxes[:, 8]) > MOVING_SPEED) | (not moving)
-        j = boxes_holding(boxes[:, :3], boxes[:, 3:6] / 2, boxes[:, 6], points, keep)
+        tokens, centres, sizes, yaws, velocities = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[k]]
+        keep = (np.hypot(*velocities.T) > MOVING_SPEED) | (not moving)
+        j = boxes_holding(centres, sizes / 2, yaws, points, keep)
         return np.array([0] + [ids.setdefault(t, len(ids) + 1) for t in tokens], np.int16)[j]
 
     def semantic(i):
@@ -1224,8 +1259,8 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         files = {r["sample_data_token"]: r for r in table("lidarseg").values()}
         grid = np.zeros(cfg.grid_shape, np.int8)
         for row in lidar[i - half : i + half + 1]:
-            points, keep = cloud(row["token"])
-            idx, inside = voxel_index(transform(np.linalg.inv(ego2world[i]) @ sensor2world(row), points), cfg)
+            idx, inside = voxel_index(in_ego(row, i), cfg)
+            keep = cloud(row["token"])[1]
             np.maximum.at(grid, idx, lut[np.fromfile(file(files[row["token"]]), np.uint8)[keep][inside]])
         return grid
 
@@ -1235,34 +1270,35 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         if name == "occupancy":
             return np.stack([voxelize(fused(i + k, i), cfg) for k in range(T)])
         if name == "lidar_depth":
-            return depth_targets(fused(i, i, 0), sample["intrinsics"], sample["cam2ego"], cfg)
+            return depth_targets(in_ego(lidar[i], i), sample["intrinsics"], sample["cam2ego"], cfg)
         if name == "semantic":
             return semantic(i)
         if name == "moving":
-            return widen_moving([holding(centres, samples[i + k], moving=True) > 0 for k in range(T)], cfg)
+            return widen_moving([holding(centres, i + k, moving=True) > 0 for k in range(T)], cfg)
         if name == "motion":
-            return np.stack([holding(centres[cfg.ground_layer + 1], samples[i + k]) for k in range(T)])
+            return np.stack([holding(centres[cfg.ground_layer + 1], i + k) for k in range(T)])
         if name == "boxes":
-            world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]][1]
-            return pad_boxes(ego_boxes(ego2world[i], world[:, :3], world[:, 3:6], world[:, 6], world[:, 7:], True, cfg))
+            _, *world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]]
+            return pad_boxes(ego_boxes(ego2world[i], *world, True, cfg))
         raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
 
     ego2world = [pose(r, "ego_pose") for r in lidar]
-    out = {}
+    out = []
     for i in range(max(cfg.history_frames, half), len(samples) - T + 1 - half):
         cameras = [keyframe[samples[i], c] for c in NUSCENES_CAMERAS]
         world2now = np.linalg.inv(ego2world[i])
-        history = range(i - cfg.history_frames, i + 1)  # oldest first
-        images = [[image(keyframe[samples[j], c]["token"]) for c in NUSCENES_CAMERAS] for j in history]
-        past2now = np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4)
-        sample = dict(images=np.array(images), past2now=past2now.astype(np.float32))  # (1 + h, N, 3, Hi, Wi)
-        cam2ego = np.array([world2now @ sensor2world(r) for r in cameras], np.float32)
-        sample.update(intrinsics=np.array([intrinsics(r) for r in cameras], np.float32), cam2ego=cam2ego)
-        sample.update(scene=int(name.split("-")[-1]), keyframe=i)
+        history = range(i - cfg.history_frames, i + 1)
+        sample = dict(  # images (1 + h, N, 3, Hi, Wi), oldest first
+            images=np.array([[image(samples[j], c) for c in NUSCENES_CAMERAS] for j in history]),
+            past2now=np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4).astype(np.float32),
+            intrinsics=np.array([intrinsics(r) for r in cameras], np.float32),
+            cam2ego=np.array([world2now @ sensor2world(r) for r in cameras], np.float32),
+            scene=int(name.split("-")[-1]),
+            keyframe=i,
+        )
         sample.update({k: label(k, i, sample) for k in labels})
-        for k, v in sample.items():
-            out.setdefault(k, []).append(v)
-    return {k: np.stack(v) for k, v in out.items()}
+        out.append(sample)
+    return {k: np.stack([s[k] for s in out]) for k in out[0]} if out else {}
 
 
 def cached_samples(cfg: Config, name, labels, cache=None):
@@ -1324,10 +1360,12 @@ def yaw_quaternion(yaw, camera=False):
 
 
 def link(rows):
-    """Chain rows in order by their prev and next tokens, '' at the ends, as nuScenes does."""
+    """Chain rows in order by their prev and next tokens, '' at the ends, as nuScenes does; the first and the last
+    token (a scene's or an instance's first_ and last_ tokens)."""
     tokens = ["", *(row["token"] for row in rows), ""]
     for i, row in enumerate(rows):
         row.update(prev=tokens[i], next=tokens[i + 2])
+    return tokens[1], tokens[-2]
 
 
 def export_nuscenes(cfg: Config, root):
@@ -1349,19 +1387,31 @@ def export_nuscenes(cfg: Config, root):
 
     def path(filename):
         """The export's file `filename`, its folder made."""
-        os.makedirs(os.path.dirname(os.path.join(root, filename)), exist_ok=True)
-        return os.path.join(root, filename)
+        full = os.path.join(root, filename)
+        os.makedirs(os.path.dirname(full), exist_ok=True)
+        return full
 
     intrinsics, cam2ego, _ = camera_rig(cfg)
-    for i, channel in enumerate(NUSCENES_CAMERAS):
+    for channel, intr, c2e in zip(NUSCENES_CAMERAS, intrinsics, cam2ego):  # a sensor and its sensor2ego, by channel
+        yaw = math.atan2(c2e[1, 2], c2e[0, 2])  # where its z axis points
         add("sensor", channel, channel=channel, modality="camera")
-        yaw = math.atan2(cam2ego[i, 1, 2], cam2ego[i, 0, 2])  # where its z axis points
-        row = add("calibrated_sensor", channel, sensor_token=channel, camera_intrinsic=intrinsics[i].tolist())
-        row.update(translation=cam2ego[i, :3, 3].tolist(), rotation=yaw_quaternion(yaw, camera=True))
+        add(
+            "calibrated_sensor",
+            channel,
+            sensor_token=channel,
+            camera_intrinsic=intr.tolist(),
+            translation=c2e[:3, 3].tolist(),
+            rotation=yaw_quaternion(yaw, camera=True),
+        )
     add("sensor", "LIDAR_TOP", channel="LIDAR_TOP", modality="lidar")
-    row = add("calibrated_sensor", "LIDAR_TOP", sensor_token="LIDAR_TOP", translation=[0, 0, LIDAR_HEIGHT])
-    row.update(rotation=yaw_quaternion(-math.pi / 2), camera_intrinsic=[])  # x right, y forward
-    lidar2ego = pose_matrix(row)
+    lidar = add(
+        "calibrated_sensor",
+        "LIDAR_TOP",
+        sensor_token="LIDAR_TOP",
+        translation=[0, 0, LIDAR_HEIGHT],
+        rotation=yaw_quaternion(-math.pi / 2),  # x right, y forward
+        camera_intrinsic=[],
+    )
     first = {cls: name for name, cls in reversed(LIDARSEG_CLASSES.items())}  # one category per class: its first name
     for cls, name in first.items():
         add("category", name, name=name, index=cls, description=name)
@@ -1369,12 +1419,11 @@ def export_nuscenes(cfg: Config, root):
     splits = {pool: [f"scene-{seed}" for seed in scene_seeds(cfg, pool)] for pool in "pretrain labelled eval".split()}
     add("map", "toy", log_tokens=sum(splits.values(), []), category="semantic_prior", filename="maps/toy.png")
     Image.new("L", (1, 1)).save(path("maps/toy.png"))  # NuScenes opens a map mask per map; a log per scene
-    for seed in itertools.chain(*map(functools.partial(scene_seeds, cfg), splits)):
-        export_scene(cfg, seed, add, path, lidar2ego)
+    for pool in splits:
+        for seed in scene_seeds(cfg, pool):
+            export_scene(cfg, seed, add, path, pose_matrix(lidar))
     for name, rows in {**tables, "splits": splits}.items():
-        write_atomic(
-            os.path.join(root, TOY_VERSION, f"{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v))
-        )
+        write_atomic(path(f"{TOY_VERSION}/{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v)))
 
 
 def export_scene(cfg: Config, seed, add, path, lidar2ego):
@@ -1391,18 +1440,33 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
     counts = {}  # keyframe -> the LiDAR returns on every box
     samples = []
 
-    def record(channel, kf, t, key, ext):
-        """The sample_data row of a sensor's frame at time t, with its own ego pose; its file's path."""
+    def record(channel, kf, t, key, ext, height=0, width=0):
+        """The sample_data row of a sensor's frame at time t (of keyframe kf's sample), with its own ego pose; its
+        file's path."""
         stamp = START_US + round(t * 1e6)
         token = f"{name}__{channel}__{stamp}"  # as nuScenes names the files
         pose = ego_pose(scene, t)
-        rotation = yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0]))
-        add("ego_pose", token, translation=pose[:3, 3].tolist(), rotation=rotation, timestamp=stamp)
-        height, width = cfg.image_size if ext == "jpg" else (0, 0)
+        add(
+            "ego_pose",
+            token,
+            translation=pose[:3, 3].tolist(),
+            rotation=yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0])),
+            timestamp=stamp,
+        )
         filename = f"{'samples' if key else 'sweeps'}/{channel}/{token}.{ext}"
-        row = add("sample_data", token, sample_token=f"{name}-{kf}", ego_pose_token=token, timestamp=stamp)
-        row.update(calibrated_sensor_token=channel, fileformat=ext[:3], is_key_frame=key, filename=filename)
-        row.update(height=height, width=width)
+        row = add(
+            "sample_data",
+            token,
+            sample_token=f"{name}-{kf}",
+            ego_pose_token=token,
+            timestamp=stamp,
+            calibrated_sensor_token=channel,
+            fileformat=ext[:3],
+            is_key_frame=key,
+            filename=filename,
+            height=height,
+            width=width,
+        )
         chains.setdefault(channel, []).append(row)
         return path(filename)
 
@@ -1411,13 +1475,15 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         samples.append(add("sample", f"{name}-{kf}", timestamp=START_US + round(t * 1e6), scene_token=name))
         images = np.round(render_frame(scene, kf, cfg, lidar=False)["images"] * 255).astype(np.uint8)  # the toy's
         for channel, im in zip(NUSCENES_CAMERAS, images):
-            file = record(channel, kf, t, True, "jpg")
+            file = record(channel, kf, t, True, "jpg", *cfg.image_size)
             Image.fromarray(im.transpose(1, 2, 0)).save(file, quality=95, subsampling=0)  # 4:4:4: no chroma blur
-        for sweep in range((kf - 1) * per + 1, kf * per + 1) if kf > keyframes[0] else [kf * per]:
-            t = sweep * cfg.keyframe_dt / per  # as cached_sweep times them; a sweep belongs to the next keyframe
+        # the sweeps after the previous keyframe up to kf's own (a sweep belongs to the next keyframe); the first
+        # keyframe has only its own
+        for sweep in range(max((kf - 1) * per + 1, keyframes[0] * per), kf * per + 1):
+            t = sweep * cfg.keyframe_dt / per  # as fuse_lidar times them
             file = record("LIDAR_TOP", kf, t, sweep == kf * per, "pcd.bin")
             ranges, cls, box = lidar_cast(scene, t, cfg)
-            ring = np.indices(ranges.shape)[0][np.isfinite(ranges)]  # (P,) the beam of every return
+            ring = np.nonzero(np.isfinite(ranges))[0]  # (P,) the beam of every return
             points, cls, box = lidar_returns(ranges, cls, box, cfg)
             sensor = transform(np.linalg.inv(lidar2ego), points)
             np.column_stack([sensor, np.zeros(len(sensor)), ring]).astype(np.float32).tofile(file)
@@ -1425,22 +1491,47 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         token = chains["LIDAR_TOP"][-1]["token"]
         seg = add("lidarseg", token, sample_data_token=token, filename=f"lidarseg/{TOY_VERSION}/{token}.bin")
         cls.astype(np.uint8).tofile(path(seg["filename"]))
-    for rows in [samples, *chains.values()]:
+    for rows in chains.values():
         link(rows)
     add("log", name, logfile=name, vehicle="toy", date_captured="", location="toy world")
-    ends = dict(first_sample_token=samples[0]["token"], last_sample_token=samples[-1]["token"])
-    add("scene", name, name=name, log_token=name, nbr_samples=len(samples), description=f"seed {seed}", **ends)
+    first, last = link(samples)
+    add(
+        "scene",
+        name,
+        name=name,
+        log_token=name,
+        nbr_samples=len(samples),
+        description=f"seed {seed}",
+        first_sample_token=first,
+        last_sample_token=last,
+    )
     for j in np.nonzero(scene.box_class == VEHICLE)[0]:
         instance = f"{name}-vehicle-{j}"
-        length, width, height = 2 * scene.box_half[j]
-        box = dict(size=[width, length, height], rotation=yaw_quaternion(scene.box_yaw[j]), attribute_tokens=[])
-        box.update(instance_token=instance, visibility_token="4", num_radar_pts=0)
-        anns = [add("sample_annotation", f"{instance}-{kf}", sample_token=f"{name}-{kf}", **box) for kf in keyframes]
-        for kf, ann in zip(keyframes, anns):
-            ann.update(translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(), num_lidar_pts=int(counts[kf][j]))
-        link(anns)
-        ends = dict(first_annotation_token=anns[0]["token"], last_annotation_token=anns[-1]["token"])
-        add("instance", instance, category_token="vehicle.car", nbr_annotations=len(anns), **ends)
+        anns = [
+            add(
+                "sample_annotation",
+                f"{instance}-{kf}",
+                sample_token=f"{name}-{kf}",
+                size=(2 * scene.box_half[j])[[1, 0, 2]].tolist(),  # (width, length, height), nuScenes' order
+                rotation=yaw_quaternion(scene.box_yaw[j]),
+                attribute_tokens=[],
+                instance_token=instance,
+                visibility_token="4",
+                num_radar_pts=0,
+                translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(),
+                num_lidar_pts=int(counts[kf][j]),
+            )
+            for kf in keyframes
+        ]
+        first, last = link(anns)
+        add(
+            "instance",
+            instance,
+            category_token="vehicle.car",
+            nbr_annotations=len(anns),
+            first_annotation_token=first,
+            last_annotation_token=last,
+        )
 
 
 def bench_nuscenes(cfg: Config):
@@ -1449,8 +1540,15 @@ def bench_nuscenes(cfg: Config):
     reads, an estimate for v1.0-mini's 404 keyframes, and the same scene re-read from the cache (run_bench)."""
     import tempfile
 
-    dense = dict(lidar_azimuths=1084, sweeps_between=9, keyframes_per_scene=1)
-    dense = dataclasses.replace(cfg, **dense, pretrain_scenes=1, labelled_scenes=1, eval_scenes=1)
+    dense = dataclasses.replace(
+        cfg,
+        lidar_azimuths=1084,
+        sweeps_between=9,
+        keyframes_per_scene=1,
+        pretrain_scenes=1,
+        labelled_scenes=1,
+        eval_scenes=1,
+    )
     with tempfile.TemporaryDirectory() as root:
         export_nuscenes(dense, root)
         dense = dataclasses.replace(dense, nuscenes=root, version=TOY_VERSION)
@@ -1459,12 +1557,14 @@ def bench_nuscenes(cfg: Config):
         ms = 1000 * np.median(timeit.repeat(functools.partial(nuscenes_samples, dense, name), number=1, repeat=5))
         cpu = 200 * (time.process_time() - cpu)  # ms per read, on all threads: what a busy machine does not inflate
         points = np.mean([os.path.getsize(f) / 20 for f in glob.glob(f"{root}/*/LIDAR_TOP/*.bin")])
-        cached = functools.partial(cached_samples, dense, name, LABELS, os.path.join(root, "cache"))
+        cached = functools.partial(cached_samples, dense, name, LABELS, f"{root}/cache")
         cached_ms = 1000 * np.median(timeit.repeat(cached, number=1, repeat=5)[1:])  # the first one writes it
-    what = f"{points:.0f} returns a sweep, {dense.fused_keyframes} keyframes x {dense.sweeps_between + 1} sweeps fused"
-    print(f"nuScenes: a keyframe's inputs and every label ({what}): {ms:.0f} ms ({cpu:.0f} ms of CPU)")
-    print(f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every")
-    print(f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe")
+    print(
+        f"nuScenes: a keyframe's inputs and every label ({points:.0f} returns a sweep, {dense.fused_keyframes} "
+        f"keyframes x {dense.sweeps_between + 1} sweeps fused): {ms:.0f} ms ({cpu:.0f} ms of CPU)\n"
+        f"  so at most {404 * ms / 60e3:.1f} min for v1.0-mini's 404 keyframes (this one-keyframe scene reads every\n"
+        f"  sweep it fuses; a scene's keyframes share them); re-read from the cache: {cached_ms:.1f} ms a keyframe"
+    )
 
 
 # ---- 7. Model ---------------------------------------------------------------
@@ -1489,7 +1589,7 @@ def frustum_points(cfg: Config, intrinsics, cam2ego):
     on pixel s*j, 1.5 pixels up and left of this; the features are learned,
     and LSS implementations differ on where a cell sits too.)
     """
-    if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape[-2:] != (4, 4) or intrinsics.shape[:-2] != cam2ego.shape[:-2]:
+    if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape != (*intrinsics.shape[:-2], 4, 4):
         got = f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
         raise ValueError(f"frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; {got}")
     s = FEATURE_STRIDE
@@ -1519,13 +1619,12 @@ def splat(features, points, cfg: Config):
         raise ValueError(f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; {got}")
     B, _, C = features.shape
     D, H, W = cfg.grid_shape
-    lo, size = (torch.tensor(x, device=points.device, dtype=points.dtype) for x in (cfg.pc_range[:3], cfg.voxel_size))
-    idx = torch.floor((points - lo) / size).long()  # (B, P, 3) as (ix, iy, iz)
-    inside = (idx >= 0).all(-1) & (idx[..., 0] < W) & (idx[..., 1] < H) & (idx[..., 2] < D)
+    idx = torch.floor((points - points.new_tensor(cfg.pc_range[:3])) / points.new_tensor(cfg.voxel_size)).long()
+    inside = ((idx >= 0) & (idx < idx.new_tensor([W, H, D]))).all(-1)  # (B, P); idx is (B, P, 3) as (ix, iy, iz)
     cell = (torch.arange(B, device=points.device)[:, None] * H + idx[..., 1]) * W + idx[..., 0]  # (B, P) flat ids
     cell = torch.where(inside, cell, B * H * W)  # points outside go to one extra row, cut off below
     bev = features.new_zeros(B * H * W + 1, C).index_add_(0, cell.flatten(), features.flatten(0, 1))  # (B*H*W+1, C)
-    return bev[:-1].view(B, H, W, C).permute(0, 3, 1, 2)  # (B, C, H, W)
+    return bev[:-1].view(B, H, W, C).movedim(-1, 1)  # (B, C, H, W)
 
 
 def warp_bev(bev, past2now, cfg: Config):
@@ -1538,15 +1637,15 @@ def warp_bev(bev, past2now, cfg: Config):
     if bev.dim() != 4 or past2now.shape != (len(bev), 4, 4):
         shapes = f"{tuple(bev.shape)} and {tuple(past2now.shape)}"
         raise ValueError(f"warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); got {shapes}")
-    eye = torch.eye(4, dtype=past2now.dtype, device=past2now.device)
+    eye = torch.eye(4).to(past2now)
     R, t = past2now[:, :3, :3], past2now[:, :3, 3]
     if (R @ R.mT - eye[:3, :3]).abs().max() > 1e-4 or (past2now[:, 3] - eye[3]).abs().max() > 1e-6:
         raise ValueError("past2now must be rigid transforms: an orthonormal rotation, a translation, last row 0 0 0 1")
     x0, y0, _, x1, y1, _ = cfg.pc_range
-    p = torch.tensor(voxel_centers(cfg)[0, :, :, :2], dtype=bev.dtype, device=bev.device)  # (H, W, 2): cell centres
+    p = bev.new_tensor(voxel_centers(cfg)[0, :, :, :2])  # (H, W, 2): cell centres
     q = (p - t[:, None, None, :2].to(bev.dtype)) @ R[:, None, :2, :2].to(bev.dtype)  # (B, H, W, 2): R^T (p - t)
     grid = torch.stack([(q[..., 0] - x0) / (x1 - x0), (q[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1  # W indexes x, H y
-    return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, C, H, W)
+    return F.grid_sample(bev, grid, align_corners=False)  # (B, C, H, W); bilinear, zeros off the grid
 
 
 def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
@@ -1555,13 +1654,15 @@ def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
     B, C = context.shape[0], context.shape[2]
     lifted = depth_logits.softmax(2)[:, :, :, None] * context[:, :, None]  # (B, N, Dd, C, h, w)
-    lifted = lifted.permute(0, 1, 2, 4, 5, 3)  # (B, N, Dd, h, w, C)
+    lifted = lifted.movedim(3, -1)  # (B, N, Dd, h, w, C)
     points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
     return splat(lifted.reshape(B, -1, C), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
 
 
-def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2):
-    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, 3, stride, dilation, dilation, bias=False)
+def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2, kernel=3):
+    """A convolution padded to keep the size (at stride 1), batch norm, ReLU."""
+    padding = dilation * (kernel // 2)
+    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False)
     return nn.Sequential(conv, (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out), nn.ReLU(inplace=True))
 
 
@@ -1574,14 +1675,19 @@ class ImageEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.image_channels
-        trunk = [conv_bn(3, c // 2, 2), conv_bn(c // 2, c, 2), conv_bn(c, c), conv_bn(c, c, dilation=2)]
-        self.trunk = nn.Sequential(*trunk, conv_bn(c, c, dilation=4))
+        self.trunk = nn.Sequential(
+            conv_bn(3, c // 2, 2),
+            conv_bn(c // 2, c, 2),
+            conv_bn(c, c),
+            conv_bn(c, c, dilation=2),
+            conv_bn(c, c, dilation=4),
+        )
         self.head = nn.Conv2d(c, cfg.num_depth_bins + cfg.context_channels, 1)
         self.num_bins = cfg.num_depth_bins
 
     def forward(self, x):
         out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
-        return out[:, : self.num_bins], out[:, self.num_bins :]  # (B*N, Dd, h, w), (B*N, C, h, w)
+        return out.tensor_split([self.num_bins], 1)  # (B*N, Dd, h, w), (B*N, C, h, w)
 
 
 class BEVEncoder(nn.Module):
@@ -1593,12 +1699,11 @@ class BEVEncoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         c = cfg.bev_width
-        c_out = cfg.bev_channels
         self.inp = conv_bn((1 + cfg.history_frames) * cfg.context_channels + 2, c)  # every keyframe + (x, y)
         self.down1 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.down2 = nn.Sequential(conv_bn(c, c, 2), conv_bn(c, c))
         self.up1 = conv_bn(2 * c, c)
-        self.up0 = nn.Sequential(nn.Conv2d(2 * c, c_out, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+        self.up0 = conv_bn(2 * c, cfg.bev_channels, kernel=1)
 
     def forward(self, x):
         x0 = self.inp(x)  # (B, c, H, W)
@@ -1643,10 +1748,11 @@ class Encoder(nn.Module):
         cfg = self.cfg
         h = cfg.history_frames
         B, frames = images.shape[:2]
-        shapes = dict(images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4))
-        shapes["past2now"] = (frames - 1, 4, 4)
+        shapes = dict(
+            images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4), past2now=(frames - 1, 4, 4)
+        )
         for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
-            if tuple(x.shape) != (B, *shapes[name]):
+            if x.shape != (B, *shapes[name]):
                 expected = ", ".join(map(str, shapes[name]))
                 raise ValueError(f"{name}: expected shape (B, {expected}), got {tuple(x.shape)}")
         if frames < 1 + h:
@@ -1681,8 +1787,7 @@ class OccupancyDecoder(nn.Module):
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
 
     def forward(self, bev):
-        B, C, H, W = bev.shape
-        x = bev.view(B, C // self.D, self.D, H, W)  # (B, C', D, H, W)
+        x = bev.unflatten(1, (-1, self.D))  # (B, C', D, H, W)
         # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
         x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
         return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
@@ -1724,10 +1829,14 @@ class UniWorld(nn.Module):
         if task in ("detection", "motion"):  # start the heatmaps (and vehicle cells) at p ~ 0.1, CenterNet's prior
             nn.init.constant_(self.head[-1].bias[: 1 if task == "detection" else 2 + cfg.future_frames], -2.2)
 
-    def forward(self, batch):
-        """batch: the INPUTS of a sample (see Encoder) -> the head's output."""
-        bev, _ = self.encoder(batch["images"], batch["intrinsics"], batch["cam2ego"], batch["past2now"])
-        return self.head(bev)
+    def forward(self, batch, objective=None):
+        """batch: the INPUTS of a sample (see Encoder) -> the head's output; for the pre-training `objective` "3d"
+        or "4d" with the current keyframe's depth logits (B*N, Dd, h, w), for "depth" those logits alone (depth
+        pre-training trains the image encoder on its own)."""
+        if objective == "depth":
+            return self.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
+        bev, depth_logits = self.encoder(*(batch[k] for k in INPUTS))
+        return self.head(bev) if objective is None else (self.head(bev), depth_logits)
 
 
 # ---- 8. Loss ----------------------------------------------------------------
@@ -1768,8 +1877,7 @@ def class_weights(semantic):
 
 def semantic_logits(out):
     """The semantic head's (B, K * D, H, W) output read as (B, K, D, H, W) class logits."""
-    B, _, H, W = out.shape
-    return out.view(B, len(CLASSES), -1, H, W)
+    return out.unflatten(1, (len(CLASSES), -1))
 
 
 # Detection, CenterPoint in miniature: every vehicle is a peak on a BEV heatmap
@@ -1791,8 +1899,8 @@ def detection_targets(boxes, cfg: Config):
     heat = np.zeros((B, H, W), np.float32)
     reg = np.zeros((B, 10, H, W), np.float32)
     mask = np.zeros((B, H, W), bool)
-    for b in range(B):
-        for x, y, z, length, width, height, yaw, vx, vy in boxes[b][~np.isnan(boxes[b][:, 0])]:
+    for b, sample in enumerate(boxes):
+        for x, y, z, length, width, height, yaw, vx, vy in sample[~np.isnan(sample[:, 0])]:
             fx, fy = (x - cfg.pc_range[0]) / cfg.voxel_size[0], (y - cfg.pc_range[1]) / cfg.voxel_size[1]
             ix, iy = math.floor(fx), math.floor(fy)
             heat[b] = np.maximum(heat[b], gaussian(ix, iy, H, W))
@@ -1816,7 +1924,7 @@ def heatmap_focal_loss(logits, heat):
 def detection_loss(out, boxes, cfg: Config):
     """Heatmap focal loss plus L1 on the regression at the centre cells; out (B, 11, H, W)."""
     heat, reg, mask = (torch.tensor(a, device=out.device) for a in detection_targets(boxes, cfg))
-    reg_loss = F.l1_loss(out[:, 1:].permute(0, 2, 3, 1)[mask], reg.permute(0, 2, 3, 1)[mask]) if mask.any() else 0.0
+    reg_loss = F.l1_loss(out[:, 1:].movedim(1, -1)[mask], reg.movedim(1, -1)[mask]) if mask.any() else 0.0
     return heatmap_focal_loss(out[:, 0], heat) + reg_loss
 
 
@@ -1834,12 +1942,11 @@ def motion_targets(ids):
     valid = np.zeros(ids.shape, bool)
     offset = np.zeros((B, T, 2, H, W), np.float32)
     for b in range(B):
-        for i in np.unique(ids[b, 0][ids[b, 0] > 0]):
-            cx, cy = xx[ids[b, 0] == i].mean(), yy[ids[b, 0] == i].mean()
-            heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
+        for i in np.setdiff1d(ids[b, 0], 0):  # the vehicles there now
             at = ids[b] == i  # (T, H, W): its cells at every horizon
-            offset[b, :, 0] += np.where(at, cx - xx, 0)  # the instances are disjoint, so each cell gets one
-            offset[b, :, 1] += np.where(at, cy - yy, 0)
+            cx, cy = xx[at[0]].mean(), yy[at[0]].mean()
+            heat[b] = np.maximum(heat[b], gaussian(round(cx), round(cy), H, W))
+            offset[b] += np.where(at[:, None], np.stack([cx - xx, cy - yy]), 0)  # disjoint: each cell gets one
             valid[b] |= at
     return ids > 0, heat, offset, valid
 
@@ -1849,10 +1956,10 @@ def motion_loss(out, ids):
     centres now, and L1 on the offsets, weighted 0.1; out (B, 3T + 1, H, W)."""
     T = ids.shape[1]
     occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
-    pos = torch.tensor(2.0, device=out.device)
+    pos = out.new_tensor(2.0)
     seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
-    pred = out[:, T + 1 :].unflatten(1, (T, 2)).permute(0, 1, 3, 4, 2)  # (B, T, H, W, 2)
-    reg = F.l1_loss(pred[valid], offset.permute(0, 1, 3, 4, 2)[valid]) if valid.any() else 0.0
+    pred = out[:, T + 1 :].unflatten(1, (T, 2)).movedim(2, -1)  # (B, T, H, W, 2)
+    reg = F.l1_loss(pred[valid], offset.movedim(2, -1)[valid]) if valid.any() else 0.0
     return seg + heatmap_focal_loss(out[:, T], heat) + 0.1 * reg  # offsets of up to ~10 cells: 0.1 keeps them in scale
 
 
@@ -1870,31 +1977,60 @@ def depth_loss(logits, target):
 # loop with a freshly initialised encoder.
 
 
+DDP_TIMEOUT = 600  # s that a rank waits in a collective for the others before the run fails, instead of hanging
+
+
+def distributed():
+    """(this process's rank, the number of processes): torchrun's once main has joined its group, else (0, 1)."""
+    if not torch.distributed.is_initialized():
+        return 0, 1
+    return torch.distributed.get_rank(), torch.distributed.get_world_size()
+
+
+def join_process_group(device, timeout=DDP_TIMEOUT):
+    """Under torchrun (RANK, WORLD_SIZE, ... in the environment) join its process group, nccl on CUDA and gloo on
+    the CPU, silence every rank's printing but rank 0's, and return this rank's device; else return `device`."""
+    if "RANK" not in os.environ:
+        return device
+    cuda = torch.device(device).type == "cuda"
+    torch.distributed.init_process_group("nccl" if cuda else "gloo", timeout=datetime.timedelta(seconds=timeout))
+    if distributed()[0]:
+        sys.stdout = open(os.devnull, "w")  # rank 0 alone prints
+    return f"cuda:{os.environ['LOCAL_RANK']}" if cuda else device
+
+
 def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", log_every=25, after_step=None):
     """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
     cfg.batch_size samples, in shuffled epochs; after_step(step, model), if
-    given, is called after every step. Returns the loss history."""
+    given, is called after every step. Returns the loss history. Under
+    torchrun the model is wrapped in DistributedDataParallel and each rank
+    takes its own cfg.batch_size samples of a step: the global batch is
+    cfg.batch_size x the ranks. Each rank's BatchNorm normalises its own
+    samples (DDP's default; rank 0's running statistics are broadcast)."""
     model.to(device).train()
+    rank, world = distributed()
+    net = model if world == 1 else nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
     gen = np.random.default_rng(cfg.seed)
     n = len(data["images"])
     history = []
     start = time.time()
-    order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size // n + 1)])  # shuffled epochs
-    for step in range(steps):
-        loss = loss_fn(model, data, np.sort(order[step * cfg.batch_size : (step + 1) * cfg.batch_size]))
+    order = np.concatenate([gen.permutation(n) for _ in range(steps * cfg.batch_size * world // n + 1)])  # epochs
+    for step in range(1, steps + 1):
+        first = ((step - 1) * world + rank) * cfg.batch_size  # this rank's shard of the step's global batch
+        loss = loss_fn(net, data, np.sort(order[first : first + cfg.batch_size]))
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         history.append(loss.item())
         if after_step:
-            after_step(step + 1, model)
-        if log_every and ((step + 1) % log_every == 0 or step + 1 == steps):
+            after_step(step, model)
+        if log_every and (step % log_every == 0 or step == steps):
             loss_avg = np.mean(history[-log_every:])
             seconds = time.time() - start
-            print(f"  {name} step {step + 1:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
+            print(f"  {name} step {step:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
     return history
 
 
@@ -1921,7 +2057,6 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
         raise ValueError(f"objective = {objective!r}: choose one of {OBJECTIVES}")
     torch.manual_seed(cfg.seed)  # weight init; scenes and batches draw from their own generators, seeded by cfg.seed
     model = UniWorld(cfg)
-    device = torch.device(device)
     T = 1 if objective == "3d" else 1 + cfg.future_frames  # volumes supervised
     if init is not None:
         load_state(model.encoder, init, "encoder")
@@ -1933,12 +2068,9 @@ def pretrain(cfg: Config, data, device="cpu", steps=None, objective="4d", init=N
     def loss_fn(model, data, idx):
         batch = to_device(data, idx, device, INPUTS + needs)
         if objective == "depth":  # the current keyframe's images, each on its own
-            logits = model.encoder.image_encoder(batch["images"][:, -1].flatten(0, 1))[0]  # (B*N, Dd, h, w)
-            return depth_loss(logits, batch["lidar_depth"].flatten(0, 1))
-        inputs = [batch[k] for k in INPUTS]
-        bev, depth_logits = model.encoder(*inputs)  # (B, C' * D, H, W), (B*N, Dd, h, w)
-        logits = model.head(bev)[:, :T]  # (B, T, D, H, W)
-        total = focal_loss(logits, batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
+            return depth_loss(model(batch, objective), batch["lidar_depth"].flatten(0, 1))
+        logits, depth_logits = model(batch, objective)  # (B, T, D, H, W), (B*N, Dd, h, w)
+        total = focal_loss(logits[:, :T], batch["occupancy"][:, :T], cfg.focal_alpha, cfg.focal_gamma)
         if "lidar_depth" in batch:
             total = total + cfg.depth_weight * depth_loss(depth_logits, batch["lidar_depth"].flatten(0, 1))
         return total
@@ -1953,7 +2085,6 @@ def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=
     the model and its loss history."""
     torch.manual_seed(cfg.seed + 1)  # the heads' (and scratch encoders') init
     model = UniWorld(cfg, task)
-    device = torch.device(device)
     if init is not None:
         load_state(model.encoder, init, "encoder")
     weights = class_weights(data["semantic"]).to(device) if task == "semantic" else None
@@ -2002,18 +2133,18 @@ def load_checkpoint(path, cfg: Config):
 
 def encoder_state(model):
     """The weights that transfer: image encoder, view transform and BEV encoder."""
-    return {k[len("encoder.") :]: v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    return {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
 
 
 # ---- 10. Metrics ------------------------------------------------------------
 
 
 @torch.no_grad()
-def predict(model, data, device="cpu", batch_size=8):
-    """Model outputs for every sample of `data`, concatenated on the CPU."""
+def predict(model, data, device="cpu"):
+    """Model outputs for every sample of `data`, in batches of 8, concatenated on the CPU."""
     model.to(device).eval()
-    batches = (to_device(data, slice(i, i + batch_size), device) for i in range(0, len(data["images"]), batch_size))
-    return torch.cat([model(b).cpu() for b in batches])
+    starts = range(0, len(data["images"]), 8)
+    return torch.cat([model(to_device(data, slice(i, i + 8), device)).cpu() for i in starts])
 
 
 def iou(pred, target, mask=None):
@@ -2024,30 +2155,21 @@ def iou(pred, target, mask=None):
     return float(np.sum(pred & target) / union) if union else float("nan")
 
 
-def occupancy_metrics(pred, data):
-    """IoU and moving-object IoU per horizon of pred (S, T, D, H, W) against data's targets."""
-    occ, mov = data["occupancy"], data["moving"]
-    T = occ.shape[1]
-    iou_moving = [iou(pred[:, k], occ[:, k], mov[:, k]) for k in range(T)]
-    return dict(iou=[iou(pred[:, k], occ[:, k]) for k in range(T)], iou_moving=iou_moving)
-
-
 def semantic_metrics(pred, target):
     """Per-class IoU from the confusion matrix summed over the held-out set;
     mIoU averages the non-empty classes."""
     K = len(CLASSES)
     conf = np.bincount(target.ravel().astype(np.int64) * K + pred.ravel(), minlength=K * K).reshape(K, K)
     tp = np.diag(conf)
-    ious = tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1)
-    per_class = {CLASSES[k]: float(ious[k]) for k in range(1, K)}
-    return dict(miou=float(np.mean(list(per_class.values()))), per_class_iou=per_class)
+    ious = (tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1))[1:]  # the non-empty classes
+    return dict(miou=float(ious.mean()), per_class_iou=dict(zip(CLASSES[1:], ious.tolist())))
 
 
 def decode_boxes(out, cfg: Config, top_k=30):
     """Head output (B, 11, H, W) -> per sample an array (k, 10): the 9 box
     values and a score. Peaks are cells that are the maximum of their 3x3
     neighbourhood (the "NMS" of CenterPoint); the top_k scores are kept."""
-    score = torch.sigmoid(out[:, 0])
+    score = out[:, 0].sigmoid()
     peaks = score * (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0])  # (B, H, W)
     _, H, W = cfg.grid_shape
     results = []
@@ -2057,7 +2179,7 @@ def decode_boxes(out, cfg: Config, top_k=30):
         o = out[b, :, iy, ix]  # (11, k) in the head's channel order
         x = cfg.pc_range[0] + (ix + o[1]) * cfg.voxel_size[0]
         y = cfg.pc_range[1] + (iy + o[2]) * cfg.voxel_size[1]
-        boxes = torch.stack([x, y, o[3], *o[4:7].exp(), torch.atan2(o[7], o[8]), o[9], o[10], s], 1)  # (k, 10)
+        boxes = torch.stack([x, y, o[3], *o[4:7].exp(), o[7].atan2(o[8]), o[9], o[10], s], 1)  # (k, 10)
         results.append(boxes[s > 0].numpy())
     return results
 
@@ -2081,7 +2203,7 @@ def match_boxes(preds, gts, threshold):
     for score, i, j in order:
         p, g = preds[i][j], gts[i]
         dist = np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])) if len(g) else np.array([np.inf])
-        k = int(np.argmin(dist))
+        k = int(dist.argmin())
         if dist[k] < threshold:
             taken[i][k] = True
             pairs.append((p, g[k]))
@@ -2090,41 +2212,50 @@ def match_boxes(preds, gts, threshold):
     return np.array(tp, bool), np.array(scores, float), pairs
 
 
-def average_precision(tp, num_gt, min_recall=0.1, min_precision=0.1):
-    """nuScenes AP: precision interpolated at recalls 0, 0.01, ..., 1 (0 past
-    the largest recall), the part above min_recall and min_precision averaged
-    and rescaled so that a perfect detector scores 1."""
+RECALLS = np.linspace(0, 1, 101)  # the recall points nuScenes reads AP and the TP errors at
+FIRST_RECALL = 11  # nuScenes' min_recall, 0.1: AP and the TP errors count the points above it, RECALLS[11:]
+MIN_PRECISION = 0.1  # nuScenes' min_precision
+
+
+def average_precision(tp, num_gt):
+    """nuScenes AP: precision interpolated at RECALLS (0 past the largest
+    recall), the part above min_recall and MIN_PRECISION averaged and rescaled
+    so that a perfect detector scores 1."""
     if num_gt == 0 or not tp.any():
         return 0.0
-    ctp, cfp = np.cumsum(tp), np.cumsum(~tp)
-    prec = np.interp(np.linspace(0, 1, 101), ctp / num_gt, ctp / (ctp + cfp), right=0)
-    prec = np.clip(prec[round(100 * min_recall) + 1 :] - min_precision, 0, None)
-    return float(prec.mean() / (1 - min_precision))
+    ctp, cfp = tp.cumsum(), np.cumsum(~tp)
+    prec = np.interp(RECALLS, ctp / num_gt, ctp / (ctp + cfp), right=0)
+    prec = np.clip(prec[FIRST_RECALL:] - MIN_PRECISION, 0, None)
+    return float(prec.mean() / (1 - MIN_PRECISION))
 
 
-def tp_errors(tp, scores, pairs, num_gt, min_recall=0.1):
+TP_ERRORS = ("mATE", "mASE", "mAOE", "mAVE")  # errors, lower is better: mAVE is the velocity error in m/s
+
+
+def tp_errors(tp, scores, pairs, num_gt):
     """nuScenes' TP errors (`accumulate` + `calc_tp`): each error's running mean
-    over the TPs in score order, read off at the 101 recall points through the
-    score reached there, and averaged over the recalls above min_recall up to
-    the largest one reached; 1 where that range is empty."""
-    names = ("mATE", "mASE", "mAOE", "mAVE")
+    over the TPs in score order, read off at the 101 RECALLS through the score
+    reached there, and averaged over the recalls above min_recall (from
+    FIRST_RECALL) up to the largest one reached; 1 where that range is empty."""
     if num_gt == 0 or not tp.any():
-        return dict.fromkeys(names, 1.0)
-    p, g = np.array([a for a, _ in pairs]), np.array([b for _, b in pairs])
-    inter = np.prod(np.minimum(p[:, 3:6], g[:, 3:6]), 1)  # the boxes aligned on centre and heading
-    translation = np.hypot(p[:, 0] - g[:, 0], p[:, 1] - g[:, 1])
-    scale = 1 - inter / (np.prod(p[:, 3:6], 1) + np.prod(g[:, 3:6], 1) - inter)
-    orientation = np.abs((p[:, 6] - g[:, 6] + np.pi) % (2 * np.pi) - np.pi)
-    velocity = np.hypot(p[:, 7] - g[:, 7], p[:, 8] - g[:, 8])
-    conf = np.interp(np.linspace(0, 1, 101), np.cumsum(tp) / num_gt, scores, right=0)  # score at each recall
-    first = round(100 * min_recall) + 1
-    reached = np.nonzero(conf)[0]
-    last = reached[-1] if len(reached) else 0
+        return dict.fromkeys(TP_ERRORS, 1.0)
+    p, g = map(np.array, zip(*pairs))  # (TP, 10) predictions, (TP, 9) ground truths
+    d = p[:, :9] - g  # (TP, 9)
+    size_p, size_g = p[:, 3:6], g[:, 3:6]  # (TP, 3): length, width, height
+    inter = np.minimum(size_p, size_g).prod(1)  # the boxes aligned on centre and heading
+    translation = np.hypot(d[:, 0], d[:, 1])
+    scale = 1 - inter / (size_p.prod(1) + size_g.prod(1) - inter)
+    orientation = abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi)
+    velocity = np.hypot(d[:, 7], d[:, 8])
+    conf = np.interp(RECALLS, tp.cumsum() / num_gt, scores, right=0)  # score at each recall
+    last = max(conf.nonzero()[0], default=0)
+    if last < FIRST_RECALL:
+        return dict.fromkeys(TP_ERRORS, 1.0)
     out = {}
-    for name, e in zip(names, (translation, scale, orientation, velocity)):
-        running = np.cumsum(e) / np.arange(1, len(e) + 1)
+    for name, e in zip(TP_ERRORS, (translation, scale, orientation, velocity)):
+        running = e.cumsum() / np.arange(1, len(e) + 1)
         at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
-        out[name] = 1.0 if last < first else float(np.mean(at_recall[first : last + 1]))
+        out[name] = float(at_recall[FIRST_RECALL : last + 1].mean())
     return out
 
 
@@ -2135,11 +2266,11 @@ def detection_metrics(preds, gts):
     instead of / 10."""
     gts = [g[~np.isnan(g[:, 0])] for g in gts]
     num_gt = sum(len(g) for g in gts)
-    aps = {d: average_precision(match_boxes(preds, gts, d)[0], num_gt) for d in DIST_THRESHOLDS}
+    aps = {str(d): average_precision(match_boxes(preds, gts, d)[0], num_gt) for d in DIST_THRESHOLDS}
     err = tp_errors(*match_boxes(preds, gts, 2.0), num_gt)
     m_ap = float(np.mean(list(aps.values())))
     nds = (5 * m_ap + sum(1 - min(1.0, e) for e in err.values())) / 9
-    return dict(map=m_ap, nds=float(nds), ap={str(d): v for d, v in aps.items()}, **err)
+    return dict(map=m_ap, nds=nds, ap=aps, **err)
 
 
 def decode_motion(out, min_score=0.3, vehicle=0.5):
@@ -2151,16 +2282,16 @@ def decode_motion(out, min_score=0.3, vehicle=0.5):
     oracle about 0.96)."""
     T = (out.shape[1] - 1) // 3
     H, W = out.shape[-2:]
-    occupied = torch.sigmoid(out[:, :T]) > vehicle  # (B, T, H, W)
-    score = torch.sigmoid(out[:, T])
+    occupied = out[:, :T].sigmoid() > vehicle  # (B, T, H, W)
+    score = out[:, T].sigmoid()
     peaks = (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]) & (score > min_score)  # (B, H, W)
-    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    xy = torch.stack(torch.meshgrid(torch.arange(W), torch.arange(H), indexing="xy"))  # (2, H, W): cells' x, y
     ids = torch.zeros(occupied.shape, dtype=torch.int64)
     for b in range(len(out)):
-        centres = torch.nonzero(peaks[b]).flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
+        centres = peaks[b].nonzero().flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
         if len(centres):
             offset = out[b, T + 1 :].unflatten(0, (T, 2))  # (T, 2, H, W)
-            pointed = torch.stack([xx + offset[:, 0], yy + offset[:, 1]], -1)  # (T, H, W, 2)
+            pointed = (xy + offset).movedim(1, -1)  # (T, H, W, 2): where each cell's offset points
             nearest = torch.cdist(pointed.reshape(-1, 2), centres).argmin(1).view(T, H, W)
             ids[b] = torch.where(occupied[b], nearest + 1, 0)
     return ids.numpy()
@@ -2174,27 +2305,25 @@ def motion_metrics(pred, true):
     unmatched instances are FPs and FNs; VPQ = sum of the matched IoUs / (TP + FP / 2 + FN / 2), over everything."""
     if pred.shape != true.shape or pred.ndim != 4:
         raise ValueError(f"motion_metrics expects two (S, T, H, W) id maps; got {pred.shape} and {true.shape}")
-    out = dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])])
-    tp = fp = fn = matched_iou = 0.0
+    matched_iou = 0.0
+    instances = 0  # true and predicted, of every sample and horizon
     for pred_seq, true_seq in zip(pred, true):
         last_match = {}  # true id -> the predicted id it was last matched to, in this sample
         for p, g in zip(pred_seq.astype(np.int64), true_seq.astype(np.int64)):
             n = max(p.max(), g.max()) + 1
             inter = np.bincount(g.ravel() * n + p.ravel(), minlength=n * n).reshape(n, n)  # [true id, predicted id]
             union = inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter
-            ious = np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+            ious = inter / np.maximum(union, 1)  # 0 where the union is empty: so is the intersection
             ious[0, :] = ious[:, 0] = 0  # background is not an instance
-            pairs = np.argwhere(ious > 0.5)  # at most one per instance
-            for t, q in pairs:
-                switched = last_match.get(t, q) != q
-                tp += not switched
-                fp += switched
-                fn += switched
-                matched_iou += 0.0 if switched else ious[t, q]
+            for t, q in np.argwhere(ious > 0.5):  # at most one per instance
+                if last_match.get(t, q) == q:  # else an identity switch
+                    matched_iou += ious[t, q]
                 last_match[t] = q
-            fn += len(np.unique(g[g > 0])) - len(pairs)
-            fp += len(np.unique(p[p > 0])) - len(pairs)
-    return dict(out, vpq=float(matched_iou / max(tp + fp / 2 + fn / 2, 1.0)))
+            instances += len(np.unique(g[g > 0])) + len(np.unique(p[p > 0]))
+    # every true instance is a TP or an FN and every predicted one a TP or an FP (a switch is one FP and one FN),
+    # so TP + FP / 2 + FN / 2 = (true + predicted instances) / 2
+    vpq = float(matched_iou / max(instances / 2, 1.0))
+    return dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])], vpq=vpq)
 
 
 THRESHOLDS = np.arange(0.05, 0.95, 0.05)  # the probability thresholds that fitting chooses from
@@ -2205,11 +2334,11 @@ def best_threshold(prob, target):
     return float(max(THRESHOLDS, key=lambda th: iou(prob > th, target)))
 
 
-def fit_thresholds(model, data, device, samples=32):
-    """Per horizon, the probability threshold with the best IoU on (a slice of)
-    the *training* data; held-out scenes never choose it."""
-    part = {k: v[:samples] for k, v in data.items()}
-    prob = torch.sigmoid(predict(model, part, device)).numpy()
+def fit_thresholds(model, data, device):
+    """Per horizon, the probability threshold with the best IoU on the first 32
+    samples of the *training* data; held-out scenes never choose it."""
+    part = {k: v[:32] for k, v in data.items()}
+    prob = predict(model, part, device).sigmoid().numpy()
     return [best_threshold(prob[:, k], part["occupancy"][:, k]) for k in range(prob.shape[1])]
 
 
@@ -2220,22 +2349,22 @@ HELD = ", held still"  # a model's own present copied to every horizon, e.g. "4D
 FOLLOW_SPEED = MAX_SPEED  # m/s: how far along its path per second the motion slope looks for a car's mass
 
 
-def box_cells(box, cells, t=0.0, grow=0.0, stretch=0.0):
-    """(H, W) bool: the cells whose centre, of cells (H, W, 2) in x and y, lies in the footprint of a box (x, y,
-    z, length, width, height, yaw, vx, vy) moved on for t seconds at its velocity, widened by `grow` m on every
-    side and by `stretch` m more at its front and back."""
-    loc = rotate_yaw(cells - (box[:2] + box[7:9] * t), -box[6])  # (H, W, 2) in the box's own axes
-    along = np.abs(loc[..., 0]) <= box[3] / 2 + grow + stretch
-    return along & (np.abs(loc[..., 1]) <= box[4] / 2 + grow)
+def cell_geometry(cfg: Config):
+    """What moved_present and motion_slope measure boxes against: the cells' centres (H, W, 2) in x and y, m; half
+    a cell's diagonal, m, by which a box is widened to reach every cell it touches; and the smear of the fused
+    keyframes, s: the fused target spreads a car over +-smear."""
+    cells = voxel_centers(cfg)[0, ..., :2]
+    grow = math.hypot(*cfg.voxel_size[:2]) / 2
+    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
+    return cells, grow, smear
 
 
 def shift_cells(grid, dx, dy):
-    """grid (..., H, W) moved by dx cells along x (W) and dy cells along y (H); zeros where it moves off."""
+    """grid (..., H, W) moved by dx cells along x (W) and dy cells along y (H), |dx| <= W and |dy| <= H; zeros
+    where it moves off."""
     H, W = grid.shape[-2:]
-    out = np.zeros_like(grid)
-    to = (Ellipsis, slice(max(dy, 0), H + min(dy, 0)), slice(max(dx, 0), W + min(dx, 0)))
-    out[to] = grid[..., max(-dy, 0) : H + min(-dy, 0), max(-dx, 0) : W + min(-dx, 0)]
-    return out
+    padded = np.pad(grid, [(0, 0)] * (grid.ndim - 2) + [(H, H), (W, W)])  # (..., 3H, 3W): zeros a grid wide round it
+    return padded[..., H - dy : 2 * H - dy, W - dx : 2 * W - dx]
 
 
 def moving_boxes(boxes):
@@ -2246,20 +2375,23 @@ def moving_boxes(boxes):
 def moved_present(data, cfg: Config):
     """The oracle forecast (S, T, D, H, W) bool: the true present (the target of now) with the voxels above the
     ground of each moving vehicle moved on at its box's velocity, by whole cells, to every horizon; the region
-    moved is the box widened by half a cell's diagonal and stretched by the smear of the fused keyframes. The best
-    a forecast could do from the present knowing every speed (new walls coming into view are still missed)."""
+    moved is the box widened by half a cell's diagonal and stretched by the smear of the fused keyframes. What a
+    forecast that knew every speed could make of the present; not an upper bound: its whole-cell shifts and widened
+    regions can score below the present held still in the band (and new walls coming into view are missed)."""
     present = data["occupancy"][:, 0]  # (S, D, H, W)
     T = data["occupancy"].shape[1]
-    cells = voxel_centers(cfg)[0, :, :, :2]  # (H, W, 2)
-    grow = math.hypot(*cfg.voxel_size[:2]) / 2
-    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt  # s: the fused target spreads a car over +-smear
+    cells, grow, smear = cell_geometry(cfg)  # (H, W, 2), m, s
     above = cfg.ground_layer + 1
-    out = np.repeat(present[:, None], T, 1)
+    out = present[:, None].repeat(T, 1)
     for s, boxes in enumerate(data["boxes"]):
         boxes = moving_boxes(boxes)
-        regions = [box_cells(b, cells, 0.0, grow, math.hypot(b[7], b[8]) * smear) for b in boxes]  # M x (H, W)
-        for region in regions:  # every moving vehicle leaves its place first, then each arrives at its next
-            out[s, 1:, above:] &= ~region
+        regions = []  # M x (H, W): the cells whose centre lies in a box's footprint, widened and stretched
+        for box in boxes:
+            loc = rotate_yaw(cells - box[:2], -box[6])  # (H, W, 2) in the box's own axes
+            stretch = math.hypot(box[7], box[8]) * smear  # m, at its front and at its back
+            region = (abs(loc[..., 0]) <= box[3] / 2 + grow + stretch) & (abs(loc[..., 1]) <= box[4] / 2 + grow)
+            out[s, 1:, above:] &= ~region  # every moving vehicle leaves its place first, then each arrives at its next
+            regions.append(region)
         for box, region in zip(boxes, regions):
             content = present[s, above:] & region  # (D - above, H, W)
             for k in range(1, T):
@@ -2268,46 +2400,58 @@ def moved_present(data, cfg: Config):
     return out
 
 
-def motion_slope(occupancy, data, cfg: Config):
+def stays_in_grid(box, t, stretch, cfg: Config):
+    """Whether the footprint of a box (x, y, z, length, width, height, yaw, vx, vy), moved on for t seconds at its
+    velocity and stretched by `stretch` m at its front and back, lies inside the grid."""
+    centre = box[:2] + box[7:9] * t
+    c = abs(math.cos(box[6]))
+    s = abs(math.sin(box[6]))
+    half = np.array([c, s]) * (box[3] / 2 + stretch) + np.array([s, c]) * box[4] / 2  # its extent along x and y
+    return bool(np.all(centre - half >= cfg.pc_range[:2]) and np.all(centre + half <= cfg.pc_range[3:5]))
+
+
+def motion_pairs(occupancy, data, cfg: Config):
     """What a forecast (S, T, D, H, W), probabilities or bool, knows of the cars' speeds, measured the same way
-    for any model: per horizon k, over every moving vehicle of data's boxes, the least-squares slope of the
-    forecast's displacement on the true one, |v| k dt. The forecast's displacement is that of the centroid,
-    along the car's velocity, of its mass (the occupancy above the ground, summed over height) in one window, the
-    same now and at k: the car's lane, centred on the car now and reaching FOLLOW_SPEED m per second of the
-    horizon and of the fusion's smear each way. 1: every car moved as far as it goes; 0: nothing known of the
-    speeds (held still, or spread evenly both ways). The oracle scores below 1: other cars of the lane, and those
-    that drive into the window, move too, and its shifts are whole cells. Returns [nan, slope at +1, ...]; nan
-    where fewer than two moving cars have mass at both times."""
+    for any model: per horizon k, for every moving vehicle of data's boxes, its true displacement |v| k dt and the
+    forecast's, m. The forecast's displacement is that of the centroid, along the car's velocity, of its mass (the
+    occupancy above the ground, summed over height) in one window, the same now and at k: the car's lane, centred
+    on the car now and reaching FOLLOW_SPEED m per second of the horizon and of the fusion's smear each way. Only
+    the cars whose box (and smear) stays inside the grid, now and at k, count: one that leaves it would seem to
+    slow down; and only where the window holds mass at both times. Returns per horizon an array (P, 2): true,
+    forecast (horizon 0's is empty)."""
     mass = occupancy[:, :, cfg.ground_layer + 1 :].sum(2)  # (S, T, H, W)
-    S, T = mass.shape[:2]
-    cells = voxel_centers(cfg)[0, :, :, :2]  # (H, W, 2)
-    grow = math.hypot(*cfg.voxel_size[:2]) / 2
-    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
-    pairs = [[] for _ in range(T)]  # per horizon, (true, forecast) displacements in m
-    for s in range(S):
-        for box in moving_boxes(data["boxes"][s]):
+    T = mass.shape[1]
+    cells, grow, smear = cell_geometry(cfg)  # (H, W, 2), m, s
+    pairs = [[] for _ in range(T)]
+    for s, boxes in enumerate(data["boxes"]):
+        for box in moving_boxes(boxes):
             speed = math.hypot(box[7], box[8])
             rel = cells - box[:2]  # (H, W, 2)
             along = rel @ box[7:9] / speed  # (H, W): m along the car's velocity
-            across = rel @ [-box[8], box[7]] / speed
-            lane = np.abs(across) <= box[4] / 2 + grow
+            lane = abs(rel @ [-box[8], box[7]] / speed) <= box[4] / 2 + grow  # (H, W): m across it, in its width
             for k in range(1, T):
                 t = k * cfg.keyframe_dt
-                window = lane & (np.abs(along) <= box[3] / 2 + grow + FOLLOW_SPEED * (t + smear))  # (H, W)
+                if not (stays_in_grid(box, 0.0, speed * smear, cfg) and stays_in_grid(box, t, speed * smear, cfg)):
+                    continue
+                window = lane & (abs(along) <= box[3] / 2 + grow + FOLLOW_SPEED * (t + smear))  # (H, W)
                 now = mass[s, 0] * window
                 then = mass[s, k] * window
                 if now.sum() > 0 and then.sum() > 0:
                     start = (now * along).sum() / now.sum()
                     end = (then * along).sum() / then.sum()
                     pairs[k].append((speed * t, end - start))
-    return [least_squares_slope(np.array(p).reshape(-1, 2)) for p in pairs]
+    return [np.array(p).reshape(-1, 2) for p in pairs]
 
 
-def least_squares_slope(xy):
-    """The slope of the least-squares line through points (P, 2), nan without two distinct x."""
-    if len(np.unique(xy[:, 0])) < 2:
-        return float("nan")
-    return float(np.polyfit(xy[:, 0], xy[:, 1], 1)[0])
+def motion_slope(occupancy, data, cfg: Config):
+    """Per horizon, the least-squares slope of motion_pairs' forecast displacement on the true one: 1 when every
+    car moved as far as it goes; 0 when nothing is known of the speeds (held still, or spread evenly both ways).
+    The oracle scores below 1: other cars of the lane, and those that drive into the window, move too, and its
+    shifts are whole cells. [nan, slope at +1, ...]; nan without two distinct true displacements."""
+    slopes = []
+    for xy in motion_pairs(occupancy, data, cfg):  # (P, 2): true, forecast
+        slopes.append(float(np.polyfit(*xy.T, 1)[0]) if len(np.unique(xy[:, 0])) > 1 else math.nan)
+    return slopes
 
 
 def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
@@ -2323,21 +2467,28 @@ def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     forecast, only its present held still. Returns {name: metrics}, the
     probabilities (S, T, D, H, W) and the thresholds."""
     thresholds = fit_thresholds(model, train_data, device)
-    prob = torch.sigmoid(predict(model, eval_data, device)).numpy()  # (S, T, D, H, W)
+    prob = predict(model, eval_data, device).sigmoid().numpy()  # (S, T, D, H, W)
     occ = eval_data["occupancy"]
     T = occ.shape[1]
-    held = np.repeat(prob[:, :1], T, 1)
+    held = prob[:, :1].repeat(T, 1)
     rows = {}  # name -> (the voxels its IoU scores, the occupancy its motion slope follows)
     if objective == "4d":
         rows["forecast"] = (prob > np.array(thresholds)[None, :, None, None, None], prob)
     rows["held still"] = (held > thresholds[0], held)
-    oracle = moved_present(eval_data, model.cfg)
-    static = np.repeat(occ[:, :1], T, 1)
-    full = np.ones_like(occ)
-    rows.update({ORACLE: (oracle, oracle), STATIC: (static, static), FULL: (full, full)})
-    scores = {}
-    for name, (pred, mass) in rows.items():
-        scores[name] = dict(occupancy_metrics(pred, eval_data), slope=motion_slope(mass, eval_data, model.cfg))
+    references = {
+        ORACLE: moved_present(eval_data, model.cfg),
+        STATIC: occ[:, :1].repeat(T, 1),
+        FULL: np.ones_like(occ),
+    }
+    rows.update({name: (ref, ref) for name, ref in references.items()})  # a reference's voxels are its mass too
+    scores = {  # IoU and moving-object IoU per horizon, and the motion slope
+        name: dict(
+            iou=[iou(pred[:, k], occ[:, k]) for k in range(T)],
+            iou_moving=[iou(pred[:, k], occ[:, k], eval_data["moving"][:, k]) for k in range(T)],
+            slope=motion_slope(mass, eval_data, model.cfg),
+        )
+        for name, (pred, mass) in rows.items()
+    }
     return scores, prob, thresholds
 
 
@@ -2347,18 +2498,17 @@ def moved_vehicles(ids):
     return np.stack([np.where(np.isin(seq, seq[0][seq[0] > 0]), seq, 0) for seq in ids])
 
 
-def fit_motion_thresholds(model, data, device, samples=32):
-    """For decode_motion, on (a slice of) the model's own *fine-tuning* scenes: the vehicle probability threshold
-    with the best IoU, then the centre score threshold with the best VPQ. After a short fine-tuning the
+def fit_motion_thresholds(model, data, device):
+    """For decode_motion, on the first 32 samples of the model's own *fine-tuning* scenes: the vehicle probability
+    threshold with the best IoU, then the centre score threshold with the best VPQ. After a short fine-tuning the
     probabilities are still low; FIERY's fixed 0.5 would find no vehicle at all."""
-    part = {k: v[:samples] for k, v in data.items()}
+    part = {k: v[:32] for k, v in data.items()}
     out = predict(model, part, device)
-    T = part["motion"].shape[1]
-    prob = torch.sigmoid(out[:, :T]).numpy()
-    vehicles = part["motion"] > 0
-    vehicle = best_threshold(prob, vehicles)
-    centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), part["motion"])["vpq"])
-    return float(centre), float(vehicle)
+    ids = part["motion"]  # (S, T, H, W)
+    prob = out[:, : ids.shape[1]].sigmoid().numpy()
+    vehicle = best_threshold(prob, ids > 0)
+    centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), ids)["vpq"])
+    return float(centre), vehicle
 
 
 def evaluate(model: UniWorld, data, device, fit_on):
@@ -2368,7 +2518,7 @@ def evaluate(model: UniWorld, data, device, fit_on):
     if model.task == "semantic":
         return semantic_metrics(semantic_logits(out).argmax(1).numpy(), data["semantic"])
     if model.task == "detection":
-        return detection_metrics(decode_boxes(out, model.cfg), list(data["boxes"]))
+        return detection_metrics(decode_boxes(out, model.cfg), data["boxes"])
     centre, vehicle = fit_motion_thresholds(model, fit_on, device)
     return dict(motion_metrics(decode_motion(out, centre, vehicle), data["motion"]), thresholds=[centre, vehicle])
 
@@ -2378,19 +2528,25 @@ def evaluate(model: UniWorld, data, device, fit_on):
 # metres, so a plot reads like the view from above the car. Every arm keeps
 # one colour in every figure.
 
-ARM_COLORS = {"scratch": "gray", "blind": "tab:brown", "3D pre-training": "tab:orange", "4D pre-training": "tab:blue"}
-ARM_COLORS.update({"depth": "tab:green", "depth, then 4D": "tab:olive", "4D, no history": "tab:cyan"})
-ARM_COLORS.update({"the paper's design": "indigo"})
 BASELINES = {STATIC: "k", ORACLE: "tab:purple", FULL: "tab:pink"}  # references, drawn dashed
-ARM_COLORS.update(BASELINES)
+ARM_COLORS = {
+    "scratch": "gray",
+    "blind": "tab:brown",
+    "3D pre-training": "tab:orange",
+    "4D pre-training": "tab:blue",
+    "depth": "tab:green",
+    "depth, then 4D": "tab:olive",
+    "4D, no history": "tab:cyan",
+    "the paper's design": "indigo",
+    **BASELINES,
+}
 
 
 def arm_style(arm):
-    """An arm's colour and line: a model's own present held still in the model's colour, dotted."""
+    """An arm's colour and line: a model's own present held still in the model's colour, dotted; a reference
+    (BASELINES) dashed."""
     name = arm.removesuffix(HELD)
-    if name in BASELINES:
-        return dict(color=BASELINES[name], ls="--")
-    return dict(color=ARM_COLORS.get(name), ls=":" if name != arm else "-")
+    return dict(color=ARM_COLORS.get(name), ls="--" if name in BASELINES else ":" if name != arm else "-")
 
 
 def show_bev(ax, image, cfg: Config, title="", **imshow):
@@ -2411,13 +2567,15 @@ def semantic_bev(semantic):
 
 def draw_boxes(ax, boxes, color="k"):
     """Footprints of boxes (M, >=7) (x, y, z, l, w, h, yaw, ...) on a show_bev axis, with a heading tick."""
-    limits = ax.get_xlim(), ax.get_ylim()
+    xlim, ylim = ax.get_xlim(), ax.get_ylim()
     for x, y, _, length, width, _, yaw in boxes[~np.isnan(boxes[:, 0]), :7]:
-        corners = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * [length / 2, width / 2]
-        pts = rotate_yaw(corners, yaw) + [x, y]
-        ax.plot(pts[:, 1], pts[:, 0], color=color, lw=1)
-        ax.plot([y, y + math.sin(yaw) * length / 2], [x, x + math.cos(yaw) * length / 2], color=color, lw=1)
-    ax.set(xlim=limits[0], ylim=limits[1])  # boxes half outside the grid do not stretch the view
+        # the outline from the front left corner round to it, then the heading tick from the front's middle to the
+        # centre: two lines per box
+        path = np.array([[1, 1, -1, -1, 1, 1, 0], [1, -1, -1, 1, 1, 0, 0]]).T * [length / 2, width / 2]  # (7, 2)
+        pts = rotate_yaw(path, yaw) + [x, y]
+        for line in (pts[:5], pts[5:]):
+            ax.plot(line[:, 1], line[:, 0], color=color, lw=1)
+    ax.set(xlim=xlim, ylim=ylim)  # boxes half outside the grid do not stretch the view
 
 
 def plot_cameras(images, cfg: Config):
@@ -2444,15 +2602,13 @@ def plot_occupancy(prob, target, cfg: Config, thresholds):
     T = target.shape[0]
     z0 = cfg.ground_layer + 1  # the first layer above the ground
     forecast = prob > np.reshape(thresholds, (-1, 1, 1, 1))
-    held = np.repeat(forecast[:1], T, 0)
-    rows = [("target", target), ("4D forecast", forecast), ("held still", held)]
+    rows = [("target", target), ("4D forecast", forecast), ("held still", forecast[:1].repeat(T, 0))]
     scale = dict(cmap="viridis", vmin=0, vmax=target.shape[1] - z0)
     fig, axes = plt.subplots(3, T, figsize=(3 * T + 1, 9), squeeze=False)
-    for r, (name, occ) in enumerate(rows):
-        for k in range(T):
-            title = f"{name}, +{k * cfg.keyframe_dt:.1f} s"
-            shown = show_bev(axes[r, k], occ[k, z0:].sum(0), cfg, title, **scale)
-            axes[r, k].label_outer()
+    for row, (name, occ) in zip(axes, rows):
+        for k, ax in enumerate(row):
+            shown = show_bev(ax, occ[k, z0:].sum(0), cfg, f"{name}, +{k * cfg.keyframe_dt:.1f} s", **scale)
+            ax.label_outer()
     fig.colorbar(shown, ax=axes, shrink=0.6, label="occupied voxels above the ground, per cell")
     return fig
 
@@ -2480,10 +2636,10 @@ def plot_detections(semantic, boxes, detections, cfg: Config):
     n = int((~np.isnan(boxes[:, 0])).sum())
     best = detections[np.argsort(-detections[:, 9])[:n]]
     lowest = f", scores >= {best[-1, 9]:.2f}" if n else ""
+    bev = semantic_bev(semantic)
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5))
-    show_bev(axes[0], semantic_bev(semantic), cfg, "semantic target, true boxes (black)")
-    title = f"the {n} best detections (red{lowest})"
-    show_bev(axes[1], semantic_bev(semantic) * 0.4 + 0.6, cfg, title)
+    show_bev(axes[0], bev, cfg, "semantic target, true boxes (black)")
+    show_bev(axes[1], bev * 0.4 + 0.6, cfg, f"the {n} best detections (red{lowest})")
     for ax in axes:
         draw_boxes(ax, boxes)
     draw_boxes(axes[1], best, "red")
@@ -2491,10 +2647,11 @@ def plot_detections(semantic, boxes, detections, cfg: Config):
     return fig
 
 
-def save_figure(fig, path):
+def save_figure(fig, folder, name):
+    """Write fig to folder/name, at 100 dpi, and close it."""
     import matplotlib.pyplot as plt
 
-    write_atomic(path, lambda p: fig.savefig(p, dpi=100))
+    write_atomic(os.path.join(folder, name), lambda p: fig.savefig(p, dpi=100))
     plt.close(fig)
 
 
@@ -2509,9 +2666,9 @@ def save_figure(fig, path):
 # differences d: "holds" if mean(d) > 2 standard errors, "fails" if mean(d) <
 # -2 standard errors, a tie otherwise.
 
-METRIC_NAMES = dict(miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ")
-METRIC_NAMES.update(slope="motion slope")
-LOWER_IS_BETTER = ("mATE", "mASE", "mAOE", "mAVE")  # errors: mAVE is the velocity error in m/s
+METRIC_NAMES = dict(
+    miou="mIoU", map="mAP", nds="NDS", iou="IoU", iou_moving="moving-object IoU", vpq="VPQ", slope="motion slope"
+)
 PER_HORIZON = dict(occupancy=("iou", "iou_moving", "slope"), motion=("iou",))  # a value per horizon, now to +F
 SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
 # a tiny budget that runs every step in seconds; its numbers mean nothing
@@ -2583,12 +2740,7 @@ CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, 
         (P4, S, HEADLINE, HELPS),
         *SEEING,
     ],
-    "depth": [
-        ("depth, then 4D", DE, HEADLINE, DD3D),
-        (P4, DE, HEADLINE, DD3D),
-        (P3, DE, HEADLINE, DD3D),
-        (DE, S, HEADLINE, ""),
-    ],
+    "depth": [(arm, DE, HEADLINE, DD3D) for arm in ("depth, then 4D", P4, P3)] + [(DE, S, HEADLINE, "")],
     "convergence": [(P4, S, CURVE, FIRST_EPOCH)],
     "fusion-frames": [
         ("3 keyframes", "1 keyframe", HEADLINE, "BEVFormer mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
@@ -2609,11 +2761,9 @@ def experiment_claims(name, cfg: Config):
     out = []
     for a, b, metrics, paper in CLAIMS[name]:
         for task, metric, *index in metrics:
-            entries = []
-            for arm in (a, b):
-                default = cfg.label_fraction if task in TASKS else None
-                arm, fraction = arm if isinstance(arm, tuple) else (arm, default)
-                entries.append((task, fraction, arm, metric, index[0] if index else None))
+            default = cfg.label_fraction if task in TASKS else None
+            arms = [arm if isinstance(arm, tuple) else (arm, default) for arm in (a, b)]  # (arm, fraction) each
+            entries = [(task, fraction, arm, metric, index[0] if index else None) for arm, fraction in arms]
             out.append((*entries, paper.get(task, "") if isinstance(paper, dict) else paper))
     return out
 
@@ -2623,37 +2773,36 @@ def label_config(arm):
     return tuple((k, v) for k, v in ARMS[arm][1].items() if k in ("fused_keyframes", "move_cars"))
 
 
-def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
+def run_seed(name, cfg: Config, device, workers, log_every):
     """One seed of an experiment: its table {(task, fraction, arm): metrics}, the held-out data and the models of
     the last arm, for the demo's figures."""
     arms, fractions, tasks, _ = EXPERIMENTS[name]
     fractions = fractions or (cfg.label_fraction,)
     start = time.time()
-    lab = dataset(cfg, "labelled", ("semantic", "boxes", "motion"), workers) if tasks else {}
+    lab = dataset(cfg, "labelled", ("semantic", "boxes", "motion"), workers)
     ev = dataset(cfg, "eval", LABELS, workers)
     if "semantic" in tasks and "semantic" not in ev:
         print("  no semantic fine-tuning: this nuScenes dataroot has no lidarseg (lidarseg.json), its labels' source")
         tasks = tuple(t for t in tasks if t != "semantic")
-    labels = ("occupancy", "lidar_depth")  # every pre-training target (pretraining_labels)
-    pools = {}  # pre-training data per way of making the labels; their images show cfg.history_frames past keyframes
-    for key in {label_config(arm) for arm in arms if ARMS[arm][0]}:
-        pool_cfg = dataclasses.replace(cfg, **dict(key))
-        pools[key] = dataset(pool_cfg, "pretrain", labels, workers)
+    keys = {label_config(arm) for arm in arms if ARMS[arm][0]}
+    # pre-training data per way of making the labels (LABEL_FREE: every pre-training target); their images show
+    # cfg.history_frames past keyframes
+    pools = {key: dataset(dataclasses.replace(cfg, **dict(key)), "pretrain", LABEL_FREE, workers) for key in keys}
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
-    held = np.repeat(ev["motion"][:, :1], ev["motion"].shape[1], 1)  # the vehicles now, held still
-    rows = {("motion", None, ORACLE): motion_metrics(moved_vehicles(ev["motion"]), ev["motion"])}
-    rows["motion", None, STATIC] = motion_metrics(held, ev["motion"])
+    motion = ev["motion"]
+    rows = {("motion", None, ORACLE): motion_metrics(moved_vehicles(motion), motion)}
+    rows["motion", None, STATIC] = motion_metrics(motion[:, :1].repeat(motion.shape[1], 1), motion)  # held still
     states = {}
     models = {}
     for arm in arms:  # pre-training, each objective in turn, for the same total number of steps
         objectives, overrides = ARMS[arm]
         pool = pools.get(label_config(arm))
         c = dataclasses.replace(cfg, **overrides)
-        steps = cfg.pretrain_steps // max(len(objectives), 1)
         for objective in objectives:
-            model, loss = pretrain(c, pool, device, steps, objective, states.get(arm), log_every=log_every)
+            steps = cfg.pretrain_steps // len(objectives)
+            model, loss = pretrain(c, pool, device, steps, objective, states.get(arm), log_every)
             states[arm] = encoder_state(model)
-        if objectives[-1:] in (("3d",), ("4d",)):
+        if objectives and objectives[-1] in ("3d", "4d"):
             scores, _, thresholds = evaluate_pretraining(model, pool, ev, device, objectives[-1])
             own = "forecast" if "forecast" in scores else "held still"  # a 3D model has only its present held still
             scores[own].update(threshold=thresholds, loss=loss)
@@ -2667,8 +2816,11 @@ def run_seed(name, cfg: Config, device="cpu", workers=2, log_every=0):
         scores = []
         score = functools.partial(score_at, checkpoints, scores, ev, device, part)
         models[task], loss = finetune(c, part, task, states.get(arm), device, checkpoints[-1], log_every, score)
-        metrics = scores[0] if len(scores) == 1 else over_checkpoints(scores, checkpoints)
-        rows[task, fraction, arm] = dict(metrics, scenes=len(set(part["scene"].tolist())), loss=loss)
+        metrics = scores[0]
+        if len(scores) > 1:  # convergence: a list over the checkpoints per metric (those that are dicts left out)
+            metrics = {k: [s[k] for s in scores] for k, v in metrics.items() if not isinstance(v, dict)}
+            metrics["steps"] = checkpoints
+        rows[task, fraction, arm] = dict(metrics, scenes=len(np.unique(part["scene"])), loss=loss)
     return rows, ev, models
 
 
@@ -2679,37 +2831,47 @@ def score_at(checkpoints, scores, data, device, fit_on, step, model):
         model.train()  # evaluate left it in eval mode
 
 
-def over_checkpoints(scores, checkpoints):
-    """The metrics of several checkpoints as one dict of lists (metrics that are dicts left out), with the steps."""
-    lists = {k: [s[k] for s in scores] for k, v in scores[0].items() if not isinstance(v, dict)}
-    return dict(lists, steps=checkpoints)
+def write_text(path, text):
+    """Write text to the file at path, whole or not at all."""
+    write_atomic(path, lambda p: open(p, "w").write(text))
 
 
-def run_experiment(name, cfg: Config, seeds, out, device="cpu", workers=2):
+def run_experiment(name, cfg: Config, seeds, out, device, workers):
     """An experiment (or the demo) over `seeds` seeds: prints the tables and the claims, writes results.json and
     figures."""
     start = time.time()
     demo = name == "demo"
     steps = cfg.finetune_steps * (1 if name in ("demo", "convergence") else EXPERIMENT_FINETUNE)
+    world = distributed()[1]
+    if world > 1:
+        print(f"data-parallel over {world} processes: each step's batch is {world} x {cfg.batch_size}, at lr {cfg.lr}")
     runs = []
     for s in range(seeds):
         c = dataclasses.replace(cfg, seed=cfg.seed + s, finetune_steps=steps)
         print(f"{name}, seed {c.seed} ({s + 1} of {seeds})", flush=True)
-        rows, ev, models = run_seed(name, c, device, workers, log_every=25 if demo else 0)
+        rows, ev, models = run_seed(name, c, device, workers, 25 if demo else 0)  # log every 25 steps in the demo
         runs.append(rows)
     summary = summarize(runs)
-    claims = [c for c in experiment_claims(name, cfg) if c[0][:3] in runs[0] and c[1][:3] in runs[0]]  # semantic?
+    claims = [c for c in experiment_claims(name, cfg) if all(e[:3] in runs[0] for e in c[:2])]  # semantic?
     claims = judge(claims, runs, cfg)
     print_results(summary, seeds, cfg)
     print_claims(claims)
     folder = out if demo else os.path.join(out, f"{name}-{cfg.seed}-{cfg.seed + seeds - 1}")
+    if distributed()[0]:  # rank 0 alone writes
+        return None
     if demo:
         demo_figures(cfg, runs[0], ev, models, folder, device)
     else:
-        save_figure(plot_experiment(name, summary, seeds, cfg), os.path.join(folder, f"{name}.png"))
-    res = dict(experiment=name, seeds=seeds, seconds=round(time.time() - start, 1), config=dataclasses.asdict(cfg))
-    res.update(claims=claims, runs=[records(rows, keep_loss=demo) for rows in runs])  # the demo plots its losses
-    write_atomic(os.path.join(folder, "results.json"), lambda p: open(p, "w").write(json.dumps(res, indent=1)))
+        save_figure(plot_experiment(name, summary, seeds, cfg), folder, f"{name}.png")
+    res = dict(
+        experiment=name,
+        seeds=seeds,
+        seconds=round(time.time() - start, 1),
+        config=dataclasses.asdict(cfg),
+        claims=claims,
+        runs=[records(rows) for rows in runs],
+    )
+    write_text(os.path.join(folder, "results.json"), json.dumps(res, indent=1))
     print(f"\nwrote {folder}/results.json and figures in {res['seconds']:.0f}s")
     return res
 
@@ -2725,13 +2887,12 @@ def summarize(runs):
     return summary
 
 
-def records(table, keep_loss=True):
-    """{(task, fraction, arm): metrics} -> a list of dicts, for JSON; without the loss histories unless keep_loss."""
-    out = [dict(task=task, fraction=fraction, arm=arm, **metrics) for (task, fraction, arm), metrics in table.items()]
-    for row in out:
-        if not keep_loss:
-            row.pop("loss", None)
-    return out
+def records(table):
+    """{(task, fraction, arm): metrics} -> a list of dicts, for JSON, without the loss histories."""
+    return [
+        dict(task=task, fraction=fraction, arm=arm, **{k: v for k, v in metrics.items() if k != "loss"})
+        for (task, fraction, arm), metrics in table.items()
+    ]
 
 
 def percent(fraction):
@@ -2762,13 +2923,11 @@ def claim_text(a, b, cfg: Config):
     """What the claim "entry a beats entry b" compares, e.g. "4D pre-training vs scratch, semantic mIoU, 25%
     labels"."""
     task, fraction_a, arm_a, metric, k = a
-    fraction_b, arm_b = b[1], b[2]
+    fraction_b, arm_b = b[1:3]
     what = f"{task} {METRIC_NAMES.get(metric, metric)}"
-    horizon = None if k is None else k % (1 + cfg.future_frames)
-    if horizon == 0 and metric in PER_HORIZON.get(task, ()):
-        what += " now"
-    elif k is not None and metric in PER_HORIZON.get(task, ()):
-        what += f" at +{horizon * cfg.keyframe_dt:.1f} s"
+    if k is not None and metric in PER_HORIZON.get(task, ()):
+        horizon = k % (1 + cfg.future_frames)
+        what += f" at +{horizon * cfg.keyframe_dt:.1f} s" if horizon else " now"
     elif k is not None:  # a score over the fine-tuning checkpoints (convergence)
         what += f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps"
     if fraction_a != fraction_b:
@@ -2782,34 +2941,48 @@ def judge(claims, runs, cfg: Config):
     table per seed). With one seed there is no verdict, only which one is ahead."""
     out = []
     for a, b, paper in claims:
-        metric, k = a[3], a[4]
+        metric, k = a[3:]
         values = np.array([[rows[e[:3]][metric] for rows in runs] for e in (a, b)], float)  # (2, seeds, ...)
         values = values if k is None else values[..., k]  # (2, seeds)
-        sign = -1 if metric in LOWER_IS_BETTER else 1
-        d = sign * (values[0] - values[1])  # > 0 where a is better
+        values = values[:, np.isfinite(values).all(0)]  # the seeds that score both (a slope is nan without cars)
+        d = (values[0] - values[1]) * (-1 if metric in TP_ERRORS else 1)  # > 0 where a is better (errors: lower)
+        diff = float(d.mean())
         se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
         if se is None:
-            verdict = "ahead" if d.mean() > 0 else "behind" if d.mean() < 0 else "level"
+            verdict = "ahead" if diff > 0 else "behind" if diff < 0 else "level"
         else:
-            verdict = "holds" if d.mean() > 2 * se else "fails" if d.mean() < -2 * se else "tie"
+            verdict = "holds" if diff > 2 * se else "fails" if diff < -2 * se else "tie"
         mean_a, mean_b = values.mean(1).tolist()
-        claim = dict(verdict=verdict, claim=claim_text(a, b, cfg), arm=row_name(a[0], a[2]), a=mean_a, b=mean_b)
-        out.append(dict(claim, diff=float(d.mean()), se=se, seeds=len(d), paper=paper))
+        out.append(
+            dict(
+                verdict=verdict,
+                claim=claim_text(a, b, cfg),
+                arm=row_name(a[0], a[2]),
+                a=mean_a,
+                b=mean_b,
+                diff=diff,
+                se=se,
+                seeds=len(d),
+                paper=paper,
+            )
+        )
     return out
 
 
-VERDICT_WORDS = dict(ahead="{} ahead", behind="{} behind", level="level")  # one seed
-VERDICT_WORDS.update(holds="holds: {} ahead", tie="tie", fails="FAILS: {} behind")  # over seeds
+VERDICT_WORDS = dict(
+    ahead="{} ahead", behind="{} behind", level="level", holds="holds: {} ahead", tie="tie", fails="FAILS: {} behind"
+)  # one seed: ahead, behind, level; over seeds: holds, tie, fails
 
 
 def verdict_text(claim):
     """A claim's paired difference (over seeds with its s.e. and d / s.e.) and its outcome in words."""
     d = claim["diff"]
+    se = claim["se"]
     words = VERDICT_WORDS[claim["verdict"]].format(claim["arm"])
-    if claim["se"] is None:
+    if se is None:
         return f"{d:+.3f}: {words}"
-    ratio = d / claim["se"] if claim["se"] else math.inf
-    return f"{d:+.3f} ± {claim['se']:.3f}, {ratio:+.2f} s.e., {claim['seeds']} seeds: {words}"
+    ratio = f", {d / se:+.2f} s.e." if se else ""  # none where every seed gives the same difference
+    return f"{d:+.3f} ± {se:.3f}{ratio}, {claim['seeds']} seeds: {words}"
 
 
 def claim_line(claim):
@@ -2818,52 +2991,54 @@ def claim_line(claim):
 
 
 def print_claims(claims):
+    """The claims, one line each, after a note when one seed can give no verdicts."""
     print()
     if claims and claims[0]["se"] is None:
         print("  One seed, so no verdicts: each line says which is ahead; the experiments decide over seeds.")
     for claim in claims:
-        print("  " + claim_line(claim))
+        print(f"  {claim_line(claim)}")
 
 
 def value_text(mean, std, seeds):
     """A mean, with its std over the seeds when there are several; "—" for none (nan)."""
     if math.isnan(mean):
         return "—"
-    return f"{mean:.3f}" + (f"±{std:.3f}" if seeds > 1 else "")
+    return f"{mean:.3f}±{std:.3f}" if seeds > 1 else f"{mean:.3f}"
 
 
-def table_rows(summary, metrics):
-    """(task, label fraction, arm, metric, means, stds) of the entries of summary that have one of `metrics`
-    {task: names}, in the order of `metrics`, then of the summary, the references (BASELINES) last."""
-    entries = sorted(summary.items(), key=lambda item: item[0][2] in BASELINES)
-    for task, names in metrics.items():
-        for metric in names:
-            for (t, fraction, arm), values in entries:
-                if t == task and metric in values:
-                    yield task, fraction, arm, metric, *values[metric]
+def print_table(header, rows, seeds):
+    """The header over the columns of cells, then per row (what, entry, cells): what, the entry's name, the cells."""
+    width = max(14 if seeds > 1 else 8, *(len(h) + 2 for h in header))
+    print(f"  {'':<68}" + "".join(f"{h:>{width}}" for h in header))
+    for what, entry, cells in rows:
+        print(f"  {what:<32}{entry:<36}" + "".join(f"{c:>{width}}" for c in cells))
 
 
 def print_rows(summary, metrics, header, seeds):
-    """One line per entry and metric of summary, a column per element of its list-valued metrics."""
-    width = max(14 if seeds > 1 else 8, *(len(h) + 2 for h in header))
-    print(f"  {'':<68}" + "".join(f"{h:>{width}}" for h in header))
-    for task, fraction, arm, metric, mean, std in table_rows(summary, metrics):
-        if not isinstance(mean, list):  # a single number: the references' VPQ next to the convergence curves
-            continue
-        what = f"{task} {METRIC_NAMES.get(metric, metric)} {labels_text(fraction)}"
-        cells = [value_text(m, s, seeds) for m, s in zip(mean, std)]
-        if arm in (STATIC, ORACLE) and metric != "slope" and header[0] == "now":  # now, both are the target
-            cells[0] = "= target"
-        print(f"  {what:<32}{row_name(task, arm):<36}" + "".join(f"{c:>{width}}" for c in cells))
+    """One line per entry of summary and list-valued metric of `metrics` {task: names}, a column per element of
+    the list; in the order of `metrics`, then of the summary, the references (BASELINES) last."""
+    entries = sorted(summary.items(), key=lambda item: item[0][2] in BASELINES)
+    rows = []
+    for task, names in metrics.items():
+        for metric in names:
+            for (t, fraction, arm), values in entries:
+                # a single number is skipped: the references' VPQ next to the convergence curves
+                if t != task or metric not in values or not isinstance(values[metric][0], list):
+                    continue
+                what = f"{task} {METRIC_NAMES.get(metric, metric)} {labels_text(fraction)}"
+                cells = [value_text(m, s, seeds) for m, s in zip(*values[metric])]
+                if arm in (STATIC, ORACLE) and metric != "slope" and header[0] == "now":  # now, both are the target
+                    cells[0] = "= target"
+                rows.append((what, row_name(task, arm), cells))
+    print_table(header, rows, seeds)
 
 
 def print_results(summary, seeds, cfg: Config):
     """The held-out means (± std over the seeds) in two tables: the metrics per horizon, then the single numbers
     (per fine-tuning checkpoint, for convergence)."""
-    T = 1 + cfg.future_frames
-    horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, T)]
+    horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, 1 + cfg.future_frames)]
     spread = " ± std" if seeds > 1 else ""
-    print(f"\nOn {cfg.eval_scenes} held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
+    print(f"\nOn the held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
     print_rows(summary, PER_HORIZON, horizons, seeds)
     band = summary.get(("occupancy", None, FULL))
     if band:
@@ -2875,15 +3050,15 @@ def print_results(summary, seeds, cfg: Config):
         print("\nOver the fine-tuning steps (mAVE: the velocity error in m/s, lower is better):")
         print_rows(summary, SINGLE, [f"{n:.0f} steps" for n in steps[0]], seeds)
         return
-    columns = [(task, metric) for task, names in SINGLE.items() for metric in names]
-    columns = [(t, m) for t, m in columns if any(k[0] == t and m in v for k, v in summary.items())]
+    columns = [
+        (t, m) for t, names in SINGLE.items() for m in names if any(k[0] == t and m in v for k, v in summary.items())
+    ]
     print("\nSingle numbers (mAVE: the velocity error in m/s, lower is better):")
-    width = 14 if seeds > 1 else 8
-    print(f"  {'':<68}" + "".join(f"{METRIC_NAMES.get(m, m):>{width}}" for _, m in columns))
-    for fraction, arm in dict.fromkeys((k[1], k[2]) for k in summary if k[0] in SINGLE):
+    rows = []
+    for fraction, arm in dict.fromkeys(k[1:] for k in summary if k[0] in SINGLE):
         found = [summary.get((task, fraction, arm), {}).get(metric) for task, metric in columns]
-        cells = ["" if v is None else value_text(*v, seeds) for v in found]
-        print(f"  {labels_text(fraction):<32}{arm:<36}" + "".join(f"{c:>{width}}" for c in cells))
+        rows.append((labels_text(fraction), arm, ["" if v is None else value_text(*v, seeds) for v in found]))
+    print_table([METRIC_NAMES.get(m, m) for _, m in columns], rows, seeds)
 
 
 HEADLINES = (  # the README's table: (experiment, claim), judged over the seeds of every results file pooled
@@ -2906,15 +3081,16 @@ def load_runs(folders):
     """{experiment: [(the command that made it, Config, runs)]} from every FOLDER/*/results.json, one entry per
     file (a set of seeds); runs: one table per seed."""
     found = {}
-    defaults = json.loads(json.dumps(dataclasses.asdict(Config())))  # tuples as lists, as in the files
+    default = Config()
     for path in sorted(p for folder in folders for p in glob.glob(os.path.join(folder, "*", "results.json"))):
         res = json.load(open(path))
-        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["config"].items()})
-        runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
         config = res["config"]
-        changed = [k for k in config if k != "seed" and config[k] != defaults[k]]
+        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+        runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
+        changed = [k for k in FIELDS if k != "seed" and getattr(cfg, k) != getattr(default, k)]
         settings = " ".join(f"{k}={json.dumps(config[k], separators=(',', ':'))}" for k in changed)
-        command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']}"
+        out = os.path.dirname(os.path.dirname(path))
+        command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']} --out {out}"
         command += f" --set {settings}" * bool(changed)
         found.setdefault(res["experiment"], []).append((command, cfg, runs))
     return found
@@ -2922,40 +3098,57 @@ def load_runs(folders):
 
 def markdown_row(cells):
     """A row of a markdown table."""
-    return "| " + " | ".join(cells) + " |"
+    return f"| {' | '.join(cells)} |"
+
+
+def pooled_claims(folders):
+    """{experiment: [(a, b, claim)]}: each claim's entries a and b (task, label fraction, arm, metric, index) and
+    the claim judged over the seeds of every results file of FOLDER/*/results.json together (load_runs)."""
+    out = {}
+    for name, sets in load_runs(folders).items():
+        cfg = sets[0][1]
+        claims = experiment_claims(name, cfg)
+        judged = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
+        out[name] = [(a, b, c) for (a, b, _), c in zip(claims, judged)]
+    return out
 
 
 def results_table(folders):
     """The results document, markdown, from FOLDER/*/results.json of every folder: the headline claims judged over
     the seeds of every file together, then each experiment's claims judged at each file's seeds and pooled."""
-    judged = {}  # experiment -> {command: its claims judged, and "pooled": over the seeds of every file}
+    pooled = {name: [c for *_, c in judged] for name, judged in pooled_claims(folders).items()}
+    sections = []  # the lines of each experiment's section
     for name, sets in load_runs(folders).items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
-        judged[name] = {command: judge(claims, runs, cfg) for command, _, runs in sets}
-        judged[name]["pooled"] = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
-    command = f"python uniworld.py --table {' '.join(folders)} --write FILE"
-    lines = ["# Results", "", f"Written by `{command}` from the results.json files of those folders, made by the"]
-    lines += ["commands listed with each experiment. On held-out scenes; each claim is decided on the per-seed paired"]
-    lines += ["differences of its two entries: holds above 2 standard errors, fails below -2, a tie between.", ""]
-    lines += ["## Headline", "", markdown_row(["claim", "the paper", "the toy: a vs b", "paired difference ± s.e."])]
-    lines += [markdown_row(["---"] * 4)]
-    for name, text in HEADLINES:
-        for c in judged.get(name, {}).get("pooled", []):
-            if c["claim"] == text:
-                numbers = f"{c['a']:.3f} vs {c['b']:.3f}"
-                lines.append(markdown_row([text, c["paper"] or "—", numbers, verdict_text(c)]))
-    for name, by_set in judged.items():
-        sets = list(by_set)[:-1]  # the commands; "pooled" is last
-        lines += ["", f"## `{name}`", ""] + [f"- set {i + 1}: `python uniworld.py {s}`" for i, s in enumerate(sets)]
-        header = ["claim", "the paper"] + [f"set {i + 1}" for i in range(len(sets))] + ["pooled"]
-        lines += ["", markdown_row(header), markdown_row(["---"] * len(header))]
+        by_set = {command: judge(claims, runs, cfg) for command, _, runs in sets}
+        sections += ["", f"## `{name}`", ""] + [f"- set {i}: `python uniworld.py {s}`" for i, s in enumerate(by_set, 1)]
+        header = ["claim", "the paper"] + [f"set {i}" for i in range(1, len(by_set) + 1)] + ["pooled"]
+        sections += ["", markdown_row(header), markdown_row(["---"] * len(header))]
         paper = None
-        for i, c in enumerate(by_set["pooled"]):
+        for judged in zip(*by_set.values(), pooled[name]):  # a claim, judged at each set's seeds and pooled
+            c = judged[-1]
             shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
             paper = c["paper"]
-            lines.append(markdown_row([c["claim"], shown] + [verdict_text(by_set[s][i]) for s in sets + ["pooled"]]))
-    return "\n".join(lines) + "\n"
+            sections.append(markdown_row([c["claim"], shown] + [verdict_text(j) for j in judged]))
+    command = f"python uniworld.py --table {' '.join(folders)} --write FILE"
+    lines = [
+        "# Results",
+        "",
+        f"Written by `{command}` from the results.json files of those folders, made by the",
+        "commands listed with each experiment. On held-out scenes; each claim is decided on the per-seed paired",
+        "differences of its two entries: holds above 2 standard errors, fails below -2, a tie between.",
+        "",
+        "## Headline",
+        "",
+        markdown_row(["claim", "the paper", "the toy: a vs b", "paired difference ± s.e."]),
+        markdown_row(["---"] * 4),
+    ]
+    for name, text in HEADLINES:
+        for c in pooled.get(name, []):
+            if c["claim"] == text:
+                lines.append(markdown_row([text, c["paper"] or "—", f"{c['a']:.3f} vs {c['b']:.3f}", verdict_text(c)]))
+    return "\n".join(lines + sections) + "\n"
 
 
 def demo_figures(cfg: Config, rows, ev, models, folder, device):
@@ -2963,16 +3156,17 @@ def demo_figures(cfg: Config, rows, ev, models, folder, device):
     save_checkpoint(models["occupancy"], cfg, os.path.join(folder, "uniworld_pretrained.pt"))
     first = {k: v[:1] for k, v in ev.items()}
     pre = rows["occupancy", None, P4]
-    prob = torch.sigmoid(predict(models["occupancy"], first, device)).numpy()[0]
-    save_figure(plot_cameras(ev["images"][0, -1], cfg), os.path.join(folder, "cameras.png"))
-    occupancy = plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"])
-    save_figure(occupancy, os.path.join(folder, "occupancy.png"))
-    losses = {"pre-training": {P4: pre["loss"]}}
-    losses.update({t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS})
-    save_figure(plot_losses(losses), os.path.join(folder, "losses.png"))
+    prob = predict(models["occupancy"], first, device).sigmoid().numpy()[0]
+    save_figure(plot_cameras(ev["images"][0, -1], cfg), folder, "cameras.png")
+    save_figure(plot_occupancy(prob, ev["occupancy"][0], cfg, pre["threshold"]), folder, "occupancy.png")
+    losses = {
+        "pre-training": {P4: pre["loss"]},
+        **{t: {f"{a}, {f:.0%}": r["loss"] for (u, f, a), r in rows.items() if u == t and f} for t in TASKS},
+    }
+    save_figure(plot_losses(losses), folder, "losses.png")
     detections = decode_boxes(predict(models["detection"], first, device), cfg)[0]
     semantic = ev["semantic"][0] if "semantic" in ev else np.zeros(cfg.grid_shape, np.int8)  # nuScenes, no lidarseg
-    save_figure(plot_detections(semantic, ev["boxes"][0], detections, cfg), os.path.join(folder, "bev.png"))
+    save_figure(plot_detections(semantic, ev["boxes"][0], detections, cfg), folder, "bev.png")
 
 
 def plot_experiment(name, summary, seeds, cfg: Config):
@@ -2988,19 +3182,26 @@ def plot_experiment(name, summary, seeds, cfg: Config):
     for ax, (task, metric, *_) in zip(axes[0], panels):
         keys = [k for k in summary if k[0] == task and metric in summary[k]]
         names = [f"{k[2]}, {labels_text(k[1])}" if k[1] else row_name(*k[::2]) for k in keys]
+        steps = summary[keys[0]].get("steps", [None])[0]  # convergence: the score over the fine-tuning steps
         for i, key in enumerate(keys):
             mean, std = summary[key][metric]
             style = arm_style(key[2])
-            if "steps" in summary[key]:  # convergence: the score over the fine-tuning steps
-                ax.errorbar(summary[key]["steps"][0], mean, std, marker="o", capsize=3, label=names[i], **style)
-                continue
-            hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
-            bar = dict(yerr=np.ravel(std)[-1], capsize=3, color=style["color"], hatch=hatch, edgecolor="k", lw=0.5)
-            ax.bar(i, np.ravel(mean)[-1], **bar)
-        if ax.get_legend_handles_labels()[0]:
-            steps = summary[keys[0]]["steps"][0]
-            ax.set(xlabel="fine-tuning steps", xscale="log")
-            ax.set_xticks(steps, [f"{s:.0f}" for s in steps])
+            if steps:
+                ax.errorbar(steps, mean, std, marker="o", capsize=3, label=names[i], **style)
+            else:
+                hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
+                ax.bar(
+                    i,
+                    np.ravel(mean)[-1],
+                    yerr=np.ravel(std)[-1],
+                    capsize=3,
+                    color=style["color"],
+                    hatch=hatch,
+                    edgecolor="k",
+                    lw=0.5,
+                )
+        if steps:
+            ax.set(xlabel="fine-tuning steps", xscale="log", xticks=steps, xticklabels=[f"{s:.0f}" for s in steps])
             ax.minorticks_off()
             ax.legend(fontsize=8)
         else:
@@ -3012,11 +3213,7 @@ def plot_experiment(name, summary, seeds, cfg: Config):
     return fig
 
 
-def training_step(model, opt, batch):
-    loss = focal_loss(model(batch), batch["occupancy"])
-    opt.zero_grad()
-    loss.backward()
-    opt.step()
+BENCH_STEPS = 10  # pre-training steps --bench times (after a first one that warms up)
 
 
 def median_ms(fn):
@@ -3024,26 +3221,21 @@ def median_ms(fn):
     return 1000 * float(np.median(timeit.repeat(fn, number=1, repeat=10)[1:]))
 
 
-def bench_step(cfg: Config, batch):
-    """A pre-training step of a fresh model on batch, ready to time."""
-    model = UniWorld(cfg)
-    opt = torch.optim.AdamW(model.parameters(), fused=True)
-    return functools.partial(training_step, model, opt, batch)
-
-
 def run_bench(cfg: Config):
-    """What sets the demo's time, as medians of repeats: rendering, and a pre-training step in ms and in GFLOP/s,
+    """What sets the demo's time: rendering (the median of repeats), and pre-training steps in ms and in GFLOP/s,
     next to a plain float32 matrix multiply's GFLOP/s, the most this machine gives."""
     t_render = median_ms(functools.partial(render_frame, make_scene(cfg, 0), 0, cfg))
     print(f"render one keyframe (6 images {cfg.image_size} and a LiDAR sweep): {t_render:.1f} ms")
-    data = scene_samples(cfg, 1, ("occupancy",))
-    batch = to_device(data, list(range(cfg.batch_size)), "cpu", INPUTS + ("occupancy",))
+    data = scene_samples(cfg, 1, pretraining_labels(cfg, "4d"))
     with FlopCounterMode(display=False) as counter:
-        bench_step(cfg, batch)()
+        pretrain(cfg, data, steps=1, log_every=0)
     gflop = counter.get_total_flops() / 1e9
-    step_ms = median_ms(bench_step(cfg, batch))
+    start = time.perf_counter()
+    pretrain(cfg, data, steps=1 + BENCH_STEPS, log_every=0)
+    step_ms = 1000 * (time.perf_counter() - start) / (1 + BENCH_STEPS)
     speed = f"{step_ms:.1f} ms, {gflop:.2f} GFLOP, {gflop / step_ms * 1000:.1f} GFLOP/s"
-    print(f"one pre-training step (batch {cfg.batch_size}; forward, backward, AdamW): {speed}")
+    print(f"a pre-training step (batch {cfg.batch_size}; forward, backward, AdamW): {speed}")
+    print(f"  {cfg.batch_size / step_ms * 1000:.1f} samples/s on each of {distributed()[1]} process(es)")
     a = torch.randn(1024, 1024)
     matmul = 2 * 1024**3 / 1e6 / median_ms(functools.partial(torch.mm, a, a))
     print(f"a 1024 x 1024 float32 matrix multiply: {matmul:.1f} GFLOP/s")
@@ -3070,8 +3262,8 @@ def main(argv=None):
     add("--quick", action="store_true", help="a tiny budget and one seed: runs in seconds, numbers meaningless")
     add("--set", nargs="+", default=[], metavar="FIELD=VALUE", help="override Config fields (JSON values)")
     args = parser.parse_args(argv)
-    cfg = Config(seed=args.seed, nuscenes=args.nuscenes, version=args.version)
-    cfg = dataclasses.replace(cfg, **(QUICK if args.quick else {}))
+    args.device = join_process_group(args.device)  # under torchrun; nothing without it
+    cfg = Config(seed=args.seed, nuscenes=args.nuscenes, version=args.version, **(QUICK if args.quick else {}))
     for item in args.set:
         name, _, text = item.partition("=")
         if name not in FIELDS:
@@ -3082,14 +3274,11 @@ def main(argv=None):
             parser.error(f"--set {item}: {e}")
     if (args.seeds is not None and args.seeds < 1) or args.workers < 0:
         parser.error("--seeds must be >= 1 and --workers >= 0")
-    try:
-        device = torch.device(args.device)
-    except RuntimeError:
-        parser.error(f"--device {args.device}: not a torch device; use cpu or cuda")
-    if device.type not in ("cpu", "cuda"):
-        parser.error(f"--device {args.device}: uniworld runs on cpu or cuda")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: no CUDA device here; use --device cpu")
+    kind = args.device.split(":")[0]
+    cuda = torch.cuda.is_available()
+    if kind not in ("cpu", "cuda") or kind == "cuda" and not cuda:
+        here = "a" if cuda else "no"
+        parser.error(f"--device {args.device}: uniworld runs on cpu or cuda ({here} CUDA device here); use cpu or cuda")
     if args.demo or args.experiment:
         name = "demo" if args.demo else args.experiment
         folder = args.out or ("runs/demo" if args.demo else "runs")
@@ -3106,7 +3295,7 @@ def main(argv=None):
     elif args.table:
         text = results_table(args.table)
         if args.write:
-            write_atomic(args.write, lambda p: open(p, "w").write(text))
+            write_text(args.write, text)
             print(f"wrote {args.write}")
         else:
             print(text, end="")
