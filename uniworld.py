@@ -3089,7 +3089,7 @@ def load_runs(folders):
         runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
         changed = [k for k in FIELDS if k != "seed" and getattr(cfg, k) != getattr(default, k)]
         settings = " ".join(f"{k}={json.dumps(config[k], separators=(',', ':'))}" for k in changed)
-        out = os.path.dirname(os.path.dirname(path))
+        out = os.path.basename(os.path.dirname(os.path.dirname(path)))  # the folder, as named from the repository
         command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']} --out {out}"
         command += f" --set {settings}" * bool(changed)
         found.setdefault(res["experiment"], []).append((command, cfg, runs))
