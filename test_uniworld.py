@@ -1446,6 +1446,19 @@ def test_the_motion_slope_is_1_for_cars_moved_at_their_speed_and_0_held_still_or
     assert math.isnan(uw.motion_slope(occ[:1], {k: v[:1] for k, v in data.items()}, CFG)[1])  # one car: no slope
 
 
+def test_a_car_that_drives_out_of_the_grid_is_not_counted():
+    T = 1 + CFG.future_frames
+    box = (8.0, 0.5, 0.8, 4.0, 2.0, 1.6, 0.0, 4.0, 0.0)  # 2 m per keyframe; the fusion's smear, 0.5 s, stretches it 2 m
+    data = dict(occupancy=car_occupancy([box], T)[None], boxes=uw.pad_boxes(np.array([box]))[None])
+    pairs = uw.motion_pairs(data["occupancy"], data, CFG)
+    # at +1.5 s its stretched front is at 14 + 2 + 2 = 18 m, past the grid's 16 m: its mass there is cut off
+    assert [len(p) for p in pairs] == [0, 1, 1, 0]
+    assert np.allclose(pairs[1], [[2.0, 2.0]]) and np.allclose(pairs[2], [[4.0, 4.0]])
+    assert uw.stays_in_grid(np.array(box), 1.0, 2.0, CFG) and not uw.stays_in_grid(np.array(box), 1.5, 2.0, CFG)
+    across = np.array([0.0, 12.5, 0.8, 4.0, 2.0, 1.6, math.pi / 2, 0.0, 0.0])  # along y: its length reaches 12.5 + 2
+    assert uw.stays_in_grid(across, 0.0, 1.5, CFG) and not uw.stays_in_grid(across, 0.0, 1.6, CFG)
+
+
 def test_the_oracle_moves_each_moving_car_of_the_present_and_leaves_the_rest():
     data = one_car_samples([2.0, 4.0, 0.0])  # the third car stands still
     wall = np.zeros(CFG.grid_shape, bool)
@@ -1519,13 +1532,25 @@ def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
     ).stdout
     assert [c["seeds"] for c in pooled] == [6] * len(claims) and [c["seeds"] for c in alone] == [3] * len(claims)
     lines = out.splitlines()
-    assert "- set 1: `python uniworld.py --experiment loss --seed 0 --seeds 3`" in lines
-    assert "- set 2: `python uniworld.py --experiment loss --seed 100 --seeds 3`" in lines
+    assert "- set 1: `python uniworld.py --experiment loss --seed 0 --seeds 3 --out a`" in lines
+    assert "- set 2: `python uniworld.py --experiment loss --seed 100 --seeds 3 --out b`" in lines
     for p, c in zip(pooled, alone):
         row = next(line for line in lines[lines.index("## `loss`") :] if line.startswith(f"| {c['claim']} |"))
         assert uw.verdict_text(c) in row and uw.verdict_text(p) in row
     uw.main(["--table", str(tmp_path / "a"), str(tmp_path / "b"), "--write", str(tmp_path / "r.md")])
     assert open(tmp_path / "r.md").read() == uw.results_table([str(tmp_path / "a"), str(tmp_path / "b")])
+
+
+def test_the_results_document_and_the_readme_headline_are_the_command_s_output(monkeypatch):
+    monkeypatch.chdir(HERE)  # the committed results, named as the command names them
+    command = "python uniworld.py --table results --write notebooks/results.md"
+    document = uw.results_table(["results"])
+    assert open("notebooks/results.md").read() == document, f"out of date: regenerate it with `{command}`"
+    body = document.split("## Headline\n\n", 1)[1].split("\n\n", 1)[0].splitlines()  # the headline table
+    assert 3 <= len(body) <= 2 + 12
+    readme = open("README.md").read()
+    missing = [row for row in body if row not in readme]
+    assert not missing, f"the README's headline is not the results document's: {missing[:1]}"
 
 
 # ---- nuScenes: the export read back, and checks that trust neither the writer nor the reader --------------------
