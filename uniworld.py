@@ -1040,9 +1040,8 @@ def to_device(data, idx, device, keys=INPUTS):
 
 NUSCENES_CAMERAS = "CAM_FRONT CAM_FRONT_RIGHT CAM_FRONT_LEFT CAM_BACK CAM_BACK_LEFT CAM_BACK_RIGHT".split()  # the rig's
 # the detection challenge's 5 vehicle classes (bus: two categories); not the emergency vehicles
-NUSCENES_VEHICLES = (
-    "vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer vehicle.construction".split()
-)
+NUSCENES_VEHICLES = """vehicle.car vehicle.truck vehicle.bus.bendy vehicle.bus.rigid vehicle.trailer
+vehicle.construction""".split()
 LIDARSEG_CLASSES = {  # lidarseg name -> class; others: dropped
     "flat.driveable_surface": ROAD,
     "flat.sidewalk": SIDEWALK,
@@ -1054,17 +1053,17 @@ LIDARSEG_CLASSES = {  # lidarseg name -> class; others: dropped
 LABEL_FREE = ("occupancy", "lidar_depth")  # made from the LiDAR alone: all that pre-training may read
 EGO_BODY = (1.0, 2.7)  # half extents (x right, y forward) of the ego car around LIDAR_TOP, m: its returns are dropped
 MOVING_SPEED = 0.3  # m/s: a vehicle faster moves (a guess at parked ones' jitter on nuScenes; toy cars: >= 0.5 or 0)
-MINI_VAL = "0103 0916"  # v1.0-mini's val scenes (nuscenes-devkit utils/splits.py), scene-NNNN; train: the other 8
-VAL_SCENES = (  # v1.0-trainval's 150 val scenes (same source); train: the other 700
-    "0003 0012 0013 0014 0015 0016 0017 0018 0035 0036 0038 0039 0092 0093 0094 0095 0096 0097 0098 0099 0100 "
-    "0101 0102 0103 0104 0105 0106 0107 0108 0109 0110 0221 0268 0269 0270 0271 0272 0273 0274 0275 0276 0277 "
-    "0278 0329 0330 0331 0332 0344 0345 0346 0519 0520 0521 0522 0523 0524 0552 0553 0554 0555 0556 0557 0558 "
-    "0559 0560 0561 0562 0563 0564 0565 0625 0626 0627 0629 0630 0632 0633 0634 0635 0636 0637 0638 0770 0771 "
-    "0775 0777 0778 0780 0781 0782 0783 0784 0794 0795 0796 0797 0798 0799 0800 0802 0904 0905 0906 0907 0908 "
-    "0909 0910 0911 0912 0913 0914 0915 0916 0917 0919 0920 0921 0922 0923 0924 0925 0926 0927 0928 0929 0930 "
-    "0931 0962 0963 0966 0967 0968 0969 0971 0972 1059 1060 1061 1062 1063 1064 1065 1066 1067 1068 1069 1070 "
-    "1071 1072 1073"
-)
+VAL_SCENES = {  # a version's val scenes, scene-NNNN (nuscenes-devkit utils/splits.py); train: the others
+    "v1.0-mini": "0103 0916",  # train: the other 8
+    "v1.0-trainval": """0003 0012 0013 0014 0015 0016 0017 0018 0035 0036 0038 0039 0092 0093 0094 0095 0096 0097 0098
+0099 0100 0101 0102 0103 0104 0105 0106 0107 0108 0109 0110 0221 0268 0269 0270 0271 0272 0273 0274 0275
+0276 0277 0278 0329 0330 0331 0332 0344 0345 0346 0519 0520 0521 0522 0523 0524 0552 0553 0554 0555 0556
+0557 0558 0559 0560 0561 0562 0563 0564 0565 0625 0626 0627 0629 0630 0632 0633 0634 0635 0636 0637 0638
+0770 0771 0775 0777 0778 0780 0781 0782 0783 0784 0794 0795 0796 0797 0798 0799 0800 0802 0904 0905 0906
+0907 0908 0909 0910 0911 0912 0913 0914 0915 0916 0917 0919 0920 0921 0922 0923 0924 0925 0926 0927 0928
+0929 0930 0931 0962 0963 0966 0967 0968 0969 0971 0972 1059 1060 1061 1062 1063 1064 1065 1066 1067 1068
+1069 1070 1071 1072 1073""",  # 150; train: the other 700
+}
 NUSCENES_CACHE = os.path.expanduser("~/.cache/uniworld")  # prepared nuScenes samples (cached_samples)
 
 
@@ -1111,14 +1110,14 @@ def nuscenes_split(cfg: Config, pool):
     path = os.path.join(folder, "splits.json")
     if os.path.exists(path):
         return json.load(open(path))[pool]
-    val = {"v1.0-mini": MINI_VAL, "v1.0-trainval": VAL_SCENES}.get(cfg.version)
+    val = VAL_SCENES.get(cfg.version)
     if val is None:
         raise ValueError(
             f"{path}: missing, and {cfg.version} has no official split here; write one: "
             '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
         )
-    names = sorted(s["name"] for s in nuscenes_table(cfg.nuscenes, cfg.version, "scene").values())
-    return [n for n in names if (n[-4:] in val.split()) == (pool == "eval")]
+    scenes = nuscenes_table(cfg.nuscenes, cfg.version, "scene").values()
+    return sorted(s["name"] for s in scenes if (s["name"][-4:] in val.split()) == (pool == "eval"))
 
 
 @functools.cache
@@ -1129,16 +1128,16 @@ def nuscenes_keyframes(root, version):
     return {(r["sample_token"], r["filename"].split("/")[1]): r for r in rows if r["is_key_frame"]}
 
 
-def box_velocity(table, ann, max_time_diff=1.5):
+def box_velocity(table, ann):
     """nuscenes-devkit's box_velocity: an annotation's global velocity (3,), m/s, from the previous to the next
     annotation of its instance (itself where one is missing). NaN with neither, or when the two are more than
-    max_time_diff s apart (twice that for a centred difference). The time is the µs difference, exactly.
+    1.5 s (its max_time_diff) apart, twice that for a centred difference. The time is the µs difference, exactly.
     `table`: a table's rows by its name."""
     first, last = (table("sample_annotation")[ann[k]] if ann[k] else ann for k in ("prev", "next"))
     dt = 1e-6 * (
         table("sample")[last["sample_token"]]["timestamp"] - table("sample")[first["sample_token"]]["timestamp"]
     )
-    if first is last or dt > max_time_diff * (1 + bool(ann["prev"] and ann["next"])):
+    if first is last or dt > 1.5 * (1 + bool(ann["prev"] and ann["next"])):
         return np.full(3, np.nan)
     return np.subtract(last["translation"], first["translation"]) / dt
 
@@ -1186,9 +1185,11 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         over the ground), so it labels surfaces only, where the toy's geometry labels solids whole."""
     table = functools.partial(nuscenes_table, cfg.nuscenes, cfg.version)
     keyframe = nuscenes_keyframes(cfg.nuscenes, cfg.version)
-    samples = [next(s["first_sample_token"] for s in table("scene").values() if s["name"] == name)]
-    while table("sample")[samples[-1]]["next"]:
-        samples.append(table("sample")[samples[-1]]["next"])
+    token = next(s["first_sample_token"] for s in table("scene").values() if s["name"] == name)
+    samples = []  # the scene's sample tokens in time order
+    while token:
+        samples.append(token)
+        token = table("sample")[token]["next"]
     lidar = [keyframe[s, "LIDAR_TOP"] for s in samples]
     hgt, wid = cfg.image_size
     half = cfg.fused_keyframes // 2
@@ -1238,10 +1239,12 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
 
     def fused(i, ref):
         """The LiDAR of keyframes i - half .. i + half and every sweep between them, in the ego frame of ref."""
-        rows = [lidar[i - half]]
-        while rows[-1]["token"] != lidar[i + half]["token"]:
-            rows.append(table("sample_data")[rows[-1]["next"]])
-        return np.concatenate([in_ego(r, ref) for r in rows])
+        row = lidar[i - half]
+        points = [in_ego(row, ref)]
+        while row["token"] != lidar[i + half]["token"]:
+            row = table("sample_data")[row["next"]]
+            points.append(in_ego(row, ref))
+        return np.concatenate(points)
 
     def holding(points, k, moving=False):
         """The motion id (...) int16 of the vehicle of keyframe k (a moving one if `moving`) that holds each world
@@ -1290,13 +1293,14 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         history = range(i - cfg.history_frames, i + 1)
         sample = dict(  # images (1 + h, N, 3, Hi, Wi), oldest first
             images=np.array([[image(samples[j], c) for c in NUSCENES_CAMERAS] for j in history]),
-            past2now=np.array([world2now @ ego2world[j] for j in history[:-1]]).reshape(-1, 4, 4).astype(np.float32),
+            past2now=np.array([world2now @ ego2world[j] for j in history[:-1]], np.float32).reshape(-1, 4, 4),
             intrinsics=np.array([intrinsics(r) for r in cameras], np.float32),
             cam2ego=np.array([world2now @ sensor2world(r) for r in cameras], np.float32),
             scene=int(name.split("-")[-1]),
             keyframe=i,
         )
-        sample.update({k: label(k, i, sample) for k in labels})
+        for k in labels:
+            sample[k] = label(k, i, sample)
         out.append(sample)
     return {k: np.stack([s[k] for s in out]) for k in out[0]} if out else {}
 
@@ -1314,7 +1318,7 @@ def cached_samples(cfg: Config, name, labels, cache=None):
         data = nuscenes_samples(cfg, name, labels)
         write_atomic(path, lambda p: np.savez(p, **data))
     with np.load(path) as npz:
-        return {k: npz[k] for k in npz.files}
+        return dict(npz)
 
 
 def dataset(cfg: Config, pool, labels=LABELS, workers=0):
@@ -1399,8 +1403,8 @@ def export_nuscenes(cfg: Config, root):
             "calibrated_sensor",
             channel,
             sensor_token=channel,
-            camera_intrinsic=intr.tolist(),
-            translation=c2e[:3, 3].tolist(),
+            camera_intrinsic=intr,
+            translation=c2e[:3, 3],
             rotation=yaw_quaternion(yaw, camera=True),
         )
     add("sensor", "LIDAR_TOP", channel="LIDAR_TOP", modality="lidar")
@@ -1422,8 +1426,11 @@ def export_nuscenes(cfg: Config, root):
     for pool in splits:
         for seed in scene_seeds(cfg, pool):
             export_scene(cfg, seed, add, path, pose_matrix(lidar))
-    for name, rows in {**tables, "splits": splits}.items():
-        write_atomic(path(f"{TOY_VERSION}/{name}.json"), lambda p, v=rows: open(p, "w").write(json.dumps(v)))
+    for name, rows in {**tables, "splits": splits}.items():  # the rows' arrays as lists
+        write_atomic(
+            path(f"{TOY_VERSION}/{name}.json"),
+            lambda p, v=rows: open(p, "w").write(json.dumps(v, default=np.ndarray.tolist)),
+        )
 
 
 def export_scene(cfg: Config, seed, add, path, lidar2ego):
@@ -1449,7 +1456,7 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         add(
             "ego_pose",
             token,
-            translation=pose[:3, 3].tolist(),
+            translation=pose[:3, 3],
             rotation=yaw_quaternion(math.atan2(pose[1, 0], pose[0, 0])),
             timestamp=stamp,
         )
@@ -1512,13 +1519,13 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
                 "sample_annotation",
                 f"{instance}-{kf}",
                 sample_token=f"{name}-{kf}",
-                size=(2 * scene.box_half[j])[[1, 0, 2]].tolist(),  # (width, length, height), nuScenes' order
+                size=(2 * scene.box_half[j])[[1, 0, 2]],  # (width, length, height), nuScenes' order
                 rotation=yaw_quaternion(scene.box_yaw[j]),
                 attribute_tokens=[],
                 instance_token=instance,
                 visibility_token="4",
                 num_radar_pts=0,
-                translation=boxes_at(scene, kf * cfg.keyframe_dt)[j].tolist(),
+                translation=boxes_at(scene, kf * cfg.keyframe_dt)[j],
                 num_lidar_pts=int(counts[kf][j]),
             )
             for kf in keyframes
