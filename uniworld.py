@@ -1116,8 +1116,11 @@ def nuscenes_split(cfg: Config, pool):
             f"{path}: missing, and {cfg.version} has no official split here; write one: "
             '{"pretrain": [scene names], "labelled": [...], "eval": [...]}'
         )
-    scenes = nuscenes_table(folder, "scene").values()
-    return sorted(s["name"] for s in scenes if (s["name"][-4:] in val.split()) == (pool == "eval"))
+    return sorted(
+        s["name"]
+        for s in nuscenes_table(folder, "scene").values()
+        if (s["name"][-4:] in val.split()) == (pool == "eval")
+    )
 
 
 @functools.cache
@@ -1493,9 +1496,9 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         for sweep in range(max((kf - 1) * per + 1, keyframes[0] * per), kf * per + 1):
             t = sweep * cfg.keyframe_dt / per  # as fuse_lidar times them
             file = record("LIDAR_TOP", kf, t, sweep == kf * per, "pcd.bin")
-            ranges, cls, box = lidar_cast(scene, t, cfg)
-            ring = np.nonzero(np.isfinite(ranges))[0]  # (P,) the beam of every return
-            points, cls, box = lidar_returns(ranges, cls, box, cfg)
+            cast = lidar_cast(scene, t, cfg)  # ranges, class ids, box indices (beams, azimuths)
+            ring = np.nonzero(np.isfinite(cast[0]))[0]  # (P,) the beam of every return
+            points, cls, box = lidar_returns(*cast, cfg)
             sensor = transform(np.linalg.inv(lidar2ego), points)
             np.column_stack([sensor, np.zeros(len(sensor)), ring]).astype(np.float32).tofile(file)
         counts[kf] = np.bincount(box[box >= 0], minlength=len(scene.box_class))  # of the keyframe's own sweep
@@ -1516,7 +1519,7 @@ def export_scene(cfg: Config, seed, add, path, lidar2ego):
         first_sample_token=first,
         last_sample_token=last,
     )
-    for j in np.nonzero(scene.box_class == VEHICLE)[0]:
+    for j in np.flatnonzero(scene.box_class == VEHICLE):
         instance = f"{name}-vehicle-{j}"
         anns = [
             add(
