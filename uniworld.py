@@ -1590,17 +1590,18 @@ def frustum_points(cfg: Config, intrinsics, cam2ego):
     and LSS implementations differ on where a cell sits too.)
     """
     if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape != (*intrinsics.shape[:-2], 4, 4):
-        got = f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
-        raise ValueError(f"frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; {got}")
+        raise ValueError(
+            "frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; "
+            f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
+        )
     s = FEATURE_STRIDE
     h, w = cfg.feature_size
-    like = dict(device=intrinsics.device, dtype=intrinsics.dtype)
-    depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins, **like) + 0.5) * cfg.depth_bins[2]  # (Dd,)
-    centre = lambda n: s * torch.arange(n, **like) + (s - 1) / 2  # of the cells' pixels, along one axis
+    depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins).to(intrinsics) + 0.5) * cfg.depth_bins[2]  # (Dd,)
+    centre = lambda n: s * torch.arange(n).to(intrinsics) + (s - 1) / 2  # of the cells' pixels, along one axis
     vv, uu = torch.meshgrid(centre(h), centre(w), indexing="ij")
     pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)  # (h, w, 3) homogeneous pixel centres
     rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(intrinsics), pix)  # (..., N, h, w, 3), z = 1
-    pts = rays[..., None, :, :, :] * depth[:, None, None, None]  # (..., N, Dd, h, w, 3) camera frame
+    pts = rays.unsqueeze(-4) * depth[:, None, None, None]  # (..., N, Dd, h, w, 3) camera frame
     rotated = torch.einsum("...ij,...dhwj->...dhwi", cam2ego[..., :3, :3], pts)  # (..., N, Dd, h, w, 3)
     return rotated + cam2ego[..., None, None, None, :3, 3]  # ego frame
 
@@ -1615,8 +1616,10 @@ def splat(features, points, cfg: Config):
     cell below each lower bound, in the first cell; floor drops them.
     """
     if features.dim() != 3 or points.shape != (*features.shape[:2], 3):
-        got = f"got features {tuple(features.shape)} and points {tuple(points.shape)}"
-        raise ValueError(f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; {got}")
+        raise ValueError(
+            "splat expects features (B, P, C) and points (B, P, 3) with the same B and P; "
+            f"got features {tuple(features.shape)} and points {tuple(points.shape)}"
+        )
     B, _, C = features.shape
     D, H, W = cfg.grid_shape
     idx = torch.floor((points - points.new_tensor(cfg.pc_range[:3])) / points.new_tensor(cfg.voxel_size)).long()
@@ -1652,18 +1655,26 @@ def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     """The LSS view transform: depth logits (B, N, Dd, h, w) and context features (B, N, C, h, w) of every
     camera -> BEV features (B, C, H, W). Each feature goes to every depth bin along its cell's ray, weighted by
     the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
-    B, C = context.shape[0], context.shape[2]
+    B, _, C = context.shape[:3]
     lifted = depth_logits.softmax(2)[:, :, :, None] * context[:, :, None]  # (B, N, Dd, C, h, w)
-    lifted = lifted.movedim(3, -1)  # (B, N, Dd, h, w, C)
     points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
-    return splat(lifted.reshape(B, -1, C), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
+    # (B, N, Dd, h, w, C) -> (B, C, H, W)
+    return splat(lifted.movedim(3, -1).reshape(B, -1, C), points.reshape(B, -1, 3), cfg)
+
+
+def upsample_cat(x, skip):
+    """skip (B, c, h, w) and x upsampled bilinearly to its (h, w), concatenated on the channels: (B, c + c_x, h, w)."""
+    return torch.cat([skip, F.interpolate(x, size=skip.shape[-2:], mode="bilinear")], 1)
 
 
 def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2, kernel=3):
     """A convolution padded to keep the size (at stride 1), batch norm, ReLU."""
     padding = dilation * (kernel // 2)
-    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False)
-    return nn.Sequential(conv, (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False),
+        (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out),
+        nn.ReLU(inplace=True),
+    )
 
 
 class ImageEncoder(nn.Module):
@@ -1686,8 +1697,8 @@ class ImageEncoder(nn.Module):
         self.num_bins = cfg.num_depth_bins
 
     def forward(self, x):
-        out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
-        return out.tensor_split([self.num_bins], 1)  # (B*N, Dd, h, w), (B*N, C, h, w)
+        # (B*N, Dd + C, h, w) -> (B*N, Dd, h, w), (B*N, C, h, w)
+        return self.head(self.trunk(x)).tensor_split([self.num_bins], 1)
 
 
 class BEVEncoder(nn.Module):
@@ -1709,10 +1720,8 @@ class BEVEncoder(nn.Module):
         x0 = self.inp(x)  # (B, c, H, W)
         x1 = self.down1(x0)  # (B, c, H/2, W/2)
         x2 = self.down2(x1)  # (B, c, H/4, W/4)
-        up = F.interpolate(x2, size=x1.shape[-2:], mode="bilinear")  # (B, c, H/2, W/2)
-        x1 = self.up1(torch.cat([x1, up], 1))  # (B, c, H/2, W/2)
-        up = F.interpolate(x1, size=x0.shape[-2:], mode="bilinear")  # (B, c, H, W)
-        return self.up0(torch.cat([x0, up], 1))  # (B, C' * D, H, W)
+        x1 = self.up1(upsample_cat(x2, x1))  # (B, 2c, H/2, W/2) -> (B, c, H/2, W/2)
+        return self.up0(upsample_cat(x1, x0))  # (B, 2c, H, W) -> (B, C' * D, H, W)
 
 
 class Encoder(nn.Module):
@@ -1733,32 +1742,29 @@ class Encoder(nn.Module):
         # The BEV cells' (x, y) centres, scaled to [-1, 1], as two extra input channels: a fixed positional
         # encoding (BEVFormer learns one), so that the encoder can tell near from far and ahead from behind.
         _, H, W = cfg.grid_shape
-        y, x = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
-        self.register_buffer("bev_coords", torch.stack([x, y])[None], persistent=False)  # (1, 2, H, W)
+        xy = torch.meshgrid(torch.linspace(-1, 1, W), torch.linspace(-1, 1, H), indexing="xy")  # 2 x (H, W)
+        self.register_buffer("bev_coords", torch.stack(xy)[None], persistent=False)  # (1, 2, H, W)
 
     def frame_bev(self, images, intrinsics, cam2ego):
         """One keyframe's six images (B, N, 3, Hi, Wi) -> its BEV features (B, C, H, W), in its own ego frame,
         and the cameras' depth logits (B*N, Dd, h, w)."""
         cameras = lambda x: x.unflatten(0, images.shape[:2])  # (B*N, ...) -> (B, N, ...)
         depth_logits, context = self.image_encoder(images.flatten(0, 1))  # (B*N, Dd, h, w), (B*N, C, h, w)
-        bev = lift_splat(cameras(depth_logits), cameras(context), intrinsics, cam2ego, self.cfg)  # (B, C, H, W)
-        return bev, depth_logits
+        # (B, C, H, W), (B*N, Dd, h, w)
+        return lift_splat(cameras(depth_logits), cameras(context), intrinsics, cam2ego, self.cfg), depth_logits
 
     def forward(self, images, intrinsics, cam2ego, past2now):
         cfg = self.cfg
         h = cfg.history_frames
         B, frames = images.shape[:2]
-        shapes = dict(
-            images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4), past2now=(frames - 1, 4, 4)
-        )
-        for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
-            if x.shape != (B, *shapes[name]):
-                expected = ", ".join(map(str, shapes[name]))
-                raise ValueError(f"{name}: expected shape (B, {expected}), got {tuple(x.shape)}")
+        shapes = ((frames, 6, 3, *cfg.image_size), (6, 3, 3), (6, 4, 4), (frames - 1, 4, 4))  # of INPUTS, after B
+        for name, x, shape in zip(INPUTS, (images, intrinsics, cam2ego, past2now), shapes):
+            if x.shape != (B, *shape):
+                raise ValueError(f"{name}: expected shape (B, {', '.join(map(str, shape))}), got {tuple(x.shape)}")
+
         if frames < 1 + h:
             raise ValueError(f"images hold {frames} keyframe(s) per sample; history_frames = {h} needs {1 + h}")
-        images = images[:, frames - 1 - h :]  # the latest 1 + h keyframes
-        past2now = past2now[:, frames - 1 - h :]
+        images = images[:, -1 - h :]  # the latest 1 + h keyframes
         if cfg.blind:
             images = torch.zeros_like(images)
         bev, depth_logits = self.frame_bev(images[:, -1], intrinsics, cam2ego)  # (B, C, H, W), now
@@ -1766,7 +1772,9 @@ class Encoder(nn.Module):
             with torch.no_grad():  # past keyframes run without gradient, as in BEVDet4D: a quarter of the step's time
                 rig = [x.repeat_interleave(h, 0) for x in (intrinsics, cam2ego)]  # each sample's rig once per frame
                 past = self.frame_bev(images[:, :-1].flatten(0, 1), *rig)[0]  # (B*h, C, H, W), each in its ego frame
-                past = warp_bev(past, past2now.flatten(0, 1), cfg).unflatten(0, (B, h)).flatten(1, 2)  # (B, h*C, H, W)
+                # warped into the current ego frame: (B*h, C, H, W) -> (B, h*C, H, W)
+                past = warp_bev(past, past2now[:, -h:].flatten(0, 1), cfg).unflatten(0, (B, h)).flatten(1, 2)
+
             bev = torch.cat([past, bev], 1)  # (B, (h + 1) C, H, W), oldest first
         bev = torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1)  # (B, (h + 1) C + 2, H, W)
         return self.bev_encoder(bev), depth_logits  # (B, C' * D, H, W), (B*N, Dd, h, w) of the current keyframe
@@ -1790,6 +1798,7 @@ class OccupancyDecoder(nn.Module):
         x = bev.unflatten(1, (-1, self.D))  # (B, C', D, H, W)
         # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
         x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
+
         return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
 
 
