@@ -1873,8 +1873,7 @@ def focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     targets = targets.to(logits.dtype)
     log_pt = -F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
-    loss = -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt)
-    return loss.mean()
+    return -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt).mean()
 
 
 def class_weights(semantic):
@@ -1965,8 +1964,7 @@ def motion_loss(out, ids):
     centres now, and L1 on the offsets, weighted 0.1; out (B, 3T + 1, H, W)."""
     T = ids.shape[1]
     occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
-    pos = out.new_tensor(2.0)
-    seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
+    seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=out.new_tensor(2.0))
     pred = out[:, T + 1 :].unflatten(1, (T, 2)).movedim(2, -1)  # (B, T, H, W, 2)
     reg = F.l1_loss(pred[valid], offset.movedim(2, -1)[valid]) if valid.any() else 0.0
     return seg + heatmap_focal_loss(out[:, T], heat) + 0.1 * reg  # offsets of up to ~10 cells: 0.1 keeps them in scale
@@ -2008,7 +2006,7 @@ def join_process_group(device, timeout=DDP_TIMEOUT):
     return f"cuda:{os.environ['LOCAL_RANK']}" if cuda else device
 
 
-def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", log_every=25, after_step=None):
+def train(model, loss_fn, data, steps, cfg: Config, device, name, log_every, after_step=None):
     """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
     cfg.batch_size samples, in shuffled epochs; after_step(step, model), if
     given, is called after every step. Returns the loss history. Under
@@ -2019,7 +2017,7 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
     model.to(device).train()
     rank, world = distributed()
     net = model if world == 1 else nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    opt = torch.optim.AdamW(model.parameters(), cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
     gen = np.random.default_rng(cfg.seed)
     n = len(data["images"])
@@ -2037,9 +2035,12 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
         if after_step:
             after_step(step, model)
         if log_every and (step % log_every == 0 or step == steps):
-            loss_avg = np.mean(history[-log_every:])
-            seconds = time.time() - start
-            print(f"  {name} step {step:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
+            print(
+                f"  {name} step {step:4d}/{steps}  loss {np.mean(history[-log_every:]):.4f}"
+                f"  {time.time() - start:5.1f}s",
+                flush=True,
+            )
+
     return history
 
 
@@ -2152,8 +2153,7 @@ def encoder_state(model):
 def predict(model, data, device="cpu"):
     """Model outputs for every sample of `data`, in batches of 8, concatenated on the CPU."""
     model.to(device).eval()
-    starts = range(0, len(data["images"]), 8)
-    return torch.cat([model(to_device(data, slice(i, i + 8), device)).cpu() for i in starts])
+    return torch.cat([model(to_device(data, slice(i, i + 8), device)).cpu() for i in range(0, len(data["images"]), 8)])
 
 
 def iou(pred, target, mask=None):
@@ -2164,11 +2164,15 @@ def iou(pred, target, mask=None):
     return float(np.sum(pred & target) / union) if union else float("nan")
 
 
+def confusion(true, pred, n):
+    """(n, n) counts of the cells of each [true, predicted] pair of labels in [0, n); int64 labels."""
+    return np.bincount(true.ravel() * n + pred.ravel(), minlength=n * n).reshape(n, n)
+
+
 def semantic_metrics(pred, target):
     """Per-class IoU from the confusion matrix summed over the held-out set;
     mIoU averages the non-empty classes."""
-    K = len(CLASSES)
-    conf = np.bincount(target.ravel().astype(np.int64) * K + pred.ravel(), minlength=K * K).reshape(K, K)
+    conf = confusion(target.astype(np.int64), pred, len(CLASSES))
     tp = np.diag(conf)
     ious = (tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1))[1:]  # the non-empty classes
     return dict(miou=float(ious.mean()), per_class_iou=dict(zip(CLASSES[1:], ious.tolist())))
@@ -2211,7 +2215,8 @@ def match_boxes(preds, gts, threshold):
     pairs = []
     for score, i, j in order:
         p, g = preds[i][j], gts[i]
-        dist = np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])) if len(g) else np.array([np.inf])
+        # one inf after the boxes, so that a sample without any has an argmin, never below the threshold
+        dist = np.append(np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])), np.inf)
         k = int(dist.argmin())
         if dist[k] < threshold:
             taken[i][k] = True
@@ -2232,8 +2237,8 @@ def average_precision(tp, num_gt):
     so that a perfect detector scores 1."""
     if num_gt == 0 or not tp.any():
         return 0.0
-    ctp, cfp = tp.cumsum(), np.cumsum(~tp)
-    prec = np.interp(RECALLS, ctp / num_gt, ctp / (ctp + cfp), right=0)
+    ctp = tp.cumsum()
+    prec = np.interp(RECALLS, ctp / num_gt, ctp / np.arange(1, len(tp) + 1), right=0)  # TPs / predictions so far
     prec = np.clip(prec[FIRST_RECALL:] - MIN_PRECISION, 0, None)
     return float(prec.mean() / (1 - MIN_PRECISION))
 
@@ -2252,16 +2257,18 @@ def tp_errors(tp, scores, pairs, num_gt):
     d = p[:, :9] - g  # (TP, 9)
     size_p, size_g = p[:, 3:6], g[:, 3:6]  # (TP, 3): length, width, height
     inter = np.minimum(size_p, size_g).prod(1)  # the boxes aligned on centre and heading
-    translation = np.hypot(d[:, 0], d[:, 1])
-    scale = 1 - inter / (size_p.prod(1) + size_g.prod(1) - inter)
-    orientation = abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi)
-    velocity = np.hypot(d[:, 7], d[:, 8])
+    errors = (  # (TP,) each, in the order of TP_ERRORS
+        np.hypot(d[:, 0], d[:, 1]),  # translation, m
+        1 - inter / (size_p.prod(1) + size_g.prod(1) - inter),  # scale: 1 - IoU
+        abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi),  # orientation, rad
+        np.hypot(d[:, 7], d[:, 8]),  # velocity, m/s
+    )
     conf = np.interp(RECALLS, tp.cumsum() / num_gt, scores, right=0)  # score at each recall
     last = max(conf.nonzero()[0], default=0)
     if last < FIRST_RECALL:
         return dict.fromkeys(TP_ERRORS, 1.0)
     out = {}
-    for name, e in zip(TP_ERRORS, (translation, scale, orientation, velocity)):
+    for name, e in zip(TP_ERRORS, errors):
         running = e.cumsum() / np.arange(1, len(e) + 1)
         at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
         out[name] = float(at_recall[FIRST_RECALL : last + 1].mean())
@@ -2278,8 +2285,7 @@ def detection_metrics(preds, gts):
     aps = {str(d): average_precision(match_boxes(preds, gts, d)[0], num_gt) for d in DIST_THRESHOLDS}
     err = tp_errors(*match_boxes(preds, gts, 2.0), num_gt)
     m_ap = float(np.mean(list(aps.values())))
-    nds = (5 * m_ap + sum(1 - min(1.0, e) for e in err.values())) / 9
-    return dict(map=m_ap, nds=nds, ap=aps, **err)
+    return dict(map=m_ap, nds=(5 * m_ap + sum(1 - min(1.0, e) for e in err.values())) / 9, ap=aps, **err)
 
 
 def decode_motion(out, min_score=0.3, vehicle=0.5):
@@ -2320,7 +2326,7 @@ def motion_metrics(pred, true):
         last_match = {}  # true id -> the predicted id it was last matched to, in this sample
         for p, g in zip(pred_seq.astype(np.int64), true_seq.astype(np.int64)):
             n = max(p.max(), g.max()) + 1
-            inter = np.bincount(g.ravel() * n + p.ravel(), minlength=n * n).reshape(n, n)  # [true id, predicted id]
+            inter = confusion(g, p, n)  # [true id, predicted id]
             union = inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter
             ious = inter / np.maximum(union, 1)  # 0 where the union is empty: so is the intersection
             ious[0, :] = ious[:, 0] = 0  # background is not an instance
@@ -2362,10 +2368,11 @@ def cell_geometry(cfg: Config):
     """What moved_present and motion_slope measure boxes against: the cells' centres (H, W, 2) in x and y, m; half
     a cell's diagonal, m, by which a box is widened to reach every cell it touches; and the smear of the fused
     keyframes, s: the fused target spreads a car over +-smear."""
-    cells = voxel_centers(cfg)[0, ..., :2]
-    grow = math.hypot(*cfg.voxel_size[:2]) / 2
-    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
-    return cells, grow, smear
+    return (
+        voxel_centers(cfg)[0, ..., :2],  # cells
+        math.hypot(*cfg.voxel_size[:2]) / 2,  # grow
+        (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt,  # smear
+    )
 
 
 def shift_cells(grid, dx, dy):
@@ -2482,14 +2489,15 @@ def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     held = prob[:, :1].repeat(T, 1)
     rows = {}  # name -> (the voxels its IoU scores, the occupancy its motion slope follows)
     if objective == "4d":
-        rows["forecast"] = (prob > np.array(thresholds)[None, :, None, None, None], prob)
+        rows["forecast"] = (prob > np.array(thresholds)[:, None, None, None], prob)  # thresholds of each horizon
     rows["held still"] = (held > thresholds[0], held)
     references = {
         ORACLE: moved_present(eval_data, model.cfg),
         STATIC: occ[:, :1].repeat(T, 1),
         FULL: np.ones_like(occ),
     }
-    rows.update({name: (ref, ref) for name, ref in references.items()})  # a reference's voxels are its mass too
+    for name, ref in references.items():
+        rows[name] = (ref, ref)  # a reference's voxels are its mass too
     scores = {  # IoU and moving-object IoU per horizon, and the motion slope
         name: dict(
             iou=[iou(pred[:, k], occ[:, k]) for k in range(T)],
@@ -2514,8 +2522,8 @@ def fit_motion_thresholds(model, data, device):
     part = {k: v[:32] for k, v in data.items()}
     out = predict(model, part, device)
     ids = part["motion"]  # (S, T, H, W)
-    prob = out[:, : ids.shape[1]].sigmoid().numpy()
-    vehicle = best_threshold(prob, ids > 0)
+    vehicle = best_threshold(out[:, : ids.shape[1]].sigmoid().numpy(), ids > 0)
+
     centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), ids)["vpq"])
     return float(centre), vehicle
 
