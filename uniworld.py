@@ -1645,7 +1645,7 @@ def warp_bev(bev, past2now, cfg: Config):
     if (R @ R.mT - eye[:3, :3]).abs().max() > 1e-4 or (past2now[:, 3] - eye[3]).abs().max() > 1e-6:
         raise ValueError("past2now must be rigid transforms: an orthonormal rotation, a translation, last row 0 0 0 1")
     x0, y0, _, x1, y1, _ = cfg.pc_range
-    p = bev.new_tensor(voxel_centers(cfg)[0, :, :, :2])  # (H, W, 2): cell centres
+    p = bev.new_tensor(voxel_centers(cfg)[0, ..., :2])  # (H, W, 2): cell centres
     q = (p - t[:, None, None, :2].to(bev.dtype)) @ R[:, None, :2, :2].to(bev.dtype)  # (B, H, W, 2): R^T (p - t)
     grid = torch.stack([(q[..., 0] - x0) / (x1 - x0), (q[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1  # W indexes x, H y
     return F.grid_sample(bev, grid, align_corners=False)  # (B, C, H, W); bilinear, zeros off the grid
@@ -2143,7 +2143,7 @@ def load_checkpoint(path, cfg: Config):
 
 def encoder_state(model):
     """The weights that transfer: image encoder, view transform and BEV encoder."""
-    return {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    return dict(model.encoder.state_dict())  # the entries of model.state_dict() under "encoder.", without it
 
 
 # ---- 10. Metrics ------------------------------------------------------------
@@ -2161,7 +2161,7 @@ def iou(pred, target, mask=None):
     if mask is not None:
         pred, target = pred & mask, target & mask
     union = np.sum(pred | target)
-    return float(np.sum(pred & target) / union) if union else float("nan")
+    return float(np.sum(pred & target) / union) if union else math.nan
 
 
 def confusion(true, pred, n):
@@ -2178,12 +2178,17 @@ def semantic_metrics(pred, target):
     return dict(miou=float(ious.mean()), per_class_iou=dict(zip(CLASSES[1:], ious.tolist())))
 
 
+def local_maxima(score):
+    """(B, H, W) -> (B, H, W) bool: the cells that are the maximum of their 3x3 neighbourhood."""
+    return score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]
+
+
 def decode_boxes(out, cfg: Config, top_k=30):
     """Head output (B, 11, H, W) -> per sample an array (k, 10): the 9 box
     values and a score. Peaks are cells that are the maximum of their 3x3
     neighbourhood (the "NMS" of CenterPoint); the top_k scores are kept."""
     score = out[:, 0].sigmoid()
-    peaks = score * (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0])  # (B, H, W)
+    peaks = score * local_maxima(score)  # (B, H, W)
     _, H, W = cfg.grid_shape
     results = []
     for b in range(len(out)):
@@ -2299,15 +2304,15 @@ def decode_motion(out, min_score=0.3, vehicle=0.5):
     H, W = out.shape[-2:]
     occupied = out[:, :T].sigmoid() > vehicle  # (B, T, H, W)
     score = out[:, T].sigmoid()
-    peaks = (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]) & (score > min_score)  # (B, H, W)
+    peaks = local_maxima(score) & (score > min_score)  # (B, H, W)
+
     xy = torch.stack(torch.meshgrid(torch.arange(W), torch.arange(H), indexing="xy"))  # (2, H, W): cells' x, y
     ids = torch.zeros(occupied.shape, dtype=torch.int64)
     for b in range(len(out)):
         centres = peaks[b].nonzero().flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
         if len(centres):
-            offset = out[b, T + 1 :].unflatten(0, (T, 2))  # (T, 2, H, W)
-            pointed = (xy + offset).movedim(1, -1)  # (T, H, W, 2): where each cell's offset points
-            nearest = torch.cdist(pointed.reshape(-1, 2), centres).argmin(1).view(T, H, W)
+            pointed = xy + out[b, T + 1 :].unflatten(0, (T, 2))  # (T, 2, H, W): where each cell's offset points
+            nearest = torch.cdist(pointed.movedim(1, -1).reshape(-1, 2), centres).argmin(1).view(T, H, W)
             ids[b] = torch.where(occupied[b], nearest + 1, 0)
     return ids.numpy()
 
@@ -2327,8 +2332,8 @@ def motion_metrics(pred, true):
         for p, g in zip(pred_seq.astype(np.int64), true_seq.astype(np.int64)):
             n = max(p.max(), g.max()) + 1
             inter = confusion(g, p, n)  # [true id, predicted id]
-            union = inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter
-            ious = inter / np.maximum(union, 1)  # 0 where the union is empty: so is the intersection
+            # inter / union, 0 where the union is empty: so is the intersection
+            ious = inter / np.maximum(inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter, 1)
             ious[0, :] = ious[:, 0] = 0  # background is not an instance
             for t, q in np.argwhere(ious > 0.5):  # at most one per instance
                 if last_match.get(t, q) == q:  # else an identity switch
@@ -2337,8 +2342,10 @@ def motion_metrics(pred, true):
             instances += len(np.unique(g[g > 0])) + len(np.unique(p[p > 0]))
     # every true instance is a TP or an FN and every predicted one a TP or an FP (a switch is one FP and one FN),
     # so TP + FP / 2 + FN / 2 = (true + predicted instances) / 2
-    vpq = float(matched_iou / max(instances / 2, 1.0))
-    return dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])], vpq=vpq)
+    return dict(
+        iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])],
+        vpq=float(matched_iou / max(instances / 2, 1.0)),
+    )
 
 
 THRESHOLDS = np.arange(0.05, 0.95, 0.05)  # the probability thresholds that fitting chooses from
