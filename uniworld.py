@@ -1595,15 +1595,14 @@ def frustum_points(cfg: Config, intrinsics, cam2ego):
             f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
         )
     s = FEATURE_STRIDE
-    h, w = cfg.feature_size
     depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins).to(intrinsics) + 0.5) * cfg.depth_bins[2]  # (Dd,)
     centre = lambda n: s * torch.arange(n).to(intrinsics) + (s - 1) / 2  # of the cells' pixels, along one axis
-    vv, uu = torch.meshgrid(centre(h), centre(w), indexing="ij")
+    vv, uu = torch.meshgrid(*map(centre, cfg.feature_size), indexing="ij")  # (h, w) each
     pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)  # (h, w, 3) homogeneous pixel centres
     rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(intrinsics), pix)  # (..., N, h, w, 3), z = 1
     pts = rays.unsqueeze(-4) * depth[:, None, None, None]  # (..., N, Dd, h, w, 3) camera frame
-    rotated = torch.einsum("...ij,...dhwj->...dhwi", cam2ego[..., :3, :3], pts)  # (..., N, Dd, h, w, 3)
-    return rotated + cam2ego[..., None, None, None, :3, 3]  # ego frame
+    # rotated (..., N, Dd, h, w, 3), then moved: ego frame
+    return torch.einsum("...ij,...dhwj->...dhwi", cam2ego[..., :3, :3], pts) + cam2ego[..., None, None, None, :3, 3]
 
 
 def splat(features, points, cfg: Config):
@@ -1638,8 +1637,10 @@ def warp_bev(bev, past2now, cfg: Config):
     zeros where the past grid does not reach. BEV is flat: only the yaw and the
     x, y translation of past2now are used."""
     if bev.dim() != 4 or past2now.shape != (len(bev), 4, 4):
-        shapes = f"{tuple(bev.shape)} and {tuple(past2now.shape)}"
-        raise ValueError(f"warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); got {shapes}")
+        raise ValueError(
+            "warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); "
+            f"got {tuple(bev.shape)} and {tuple(past2now.shape)}"
+        )
     eye = torch.eye(4).to(past2now)
     R, t = past2now[:, :3, :3], past2now[:, :3, 3]
     if (R @ R.mT - eye[:3, :3]).abs().max() > 1e-4 or (past2now[:, 3] - eye[3]).abs().max() > 1e-6:
@@ -1655,11 +1656,10 @@ def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     """The LSS view transform: depth logits (B, N, Dd, h, w) and context features (B, N, C, h, w) of every
     camera -> BEV features (B, C, H, W). Each feature goes to every depth bin along its cell's ray, weighted by
     the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
-    B, _, C = context.shape[:3]
     lifted = depth_logits.softmax(2)[:, :, :, None] * context[:, :, None]  # (B, N, Dd, C, h, w)
     points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
-    # (B, N, Dd, h, w, C) -> (B, C, H, W)
-    return splat(lifted.movedim(3, -1).reshape(B, -1, C), points.reshape(B, -1, 3), cfg)
+    # (B, N, Dd, h, w, C) and (B, N, Dd, h, w, 3), flattened to (B, N*Dd*h*w, ...) -> (B, C, H, W)
+    return splat(lifted.movedim(3, -1).flatten(1, -2), points.flatten(1, -2), cfg)
 
 
 def upsample_cat(x, skip):
@@ -1761,7 +1761,6 @@ class Encoder(nn.Module):
         for name, x, shape in zip(INPUTS, (images, intrinsics, cam2ego, past2now), shapes):
             if x.shape != (B, *shape):
                 raise ValueError(f"{name}: expected shape (B, {', '.join(map(str, shape))}), got {tuple(x.shape)}")
-
         if frames < 1 + h:
             raise ValueError(f"images hold {frames} keyframe(s) per sample; history_frames = {h} needs {1 + h}")
         images = images[:, -1 - h :]  # the latest 1 + h keyframes
@@ -1774,7 +1773,6 @@ class Encoder(nn.Module):
                 past = self.frame_bev(images[:, :-1].flatten(0, 1), *rig)[0]  # (B*h, C, H, W), each in its ego frame
                 # warped into the current ego frame: (B*h, C, H, W) -> (B, h*C, H, W)
                 past = warp_bev(past, past2now[:, -h:].flatten(0, 1), cfg).unflatten(0, (B, h)).flatten(1, 2)
-
             bev = torch.cat([past, bev], 1)  # (B, (h + 1) C, H, W), oldest first
         bev = torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1)  # (B, (h + 1) C + 2, H, W)
         return self.bev_encoder(bev), depth_logits  # (B, C' * D, H, W), (B*N, Dd, h, w) of the current keyframe
@@ -1795,10 +1793,9 @@ class OccupancyDecoder(nn.Module):
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
 
     def forward(self, bev):
-        x = bev.unflatten(1, (-1, self.D))  # (B, C', D, H, W)
-        # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
-        x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
-
+        # (B, C', D, H, W) -> (B, 2C', D, H, W); channels-last only changes the memory layout: CPU 3D convolutions
+        # run ~1.7x faster in it
+        x = self.convs(bev.unflatten(1, (-1, self.D)).contiguous(memory_format=torch.channels_last_3d))
         return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
 
 
@@ -2040,7 +2037,6 @@ def train(model, loss_fn, data, steps, cfg: Config, device, name, log_every, aft
                 f"  {time.time() - start:5.1f}s",
                 flush=True,
             )
-
     return history
 
 
@@ -2256,8 +2252,9 @@ def tp_errors(tp, scores, pairs, num_gt):
     over the TPs in score order, read off at the 101 RECALLS through the score
     reached there, and averaged over the recalls above min_recall (from
     FIRST_RECALL) up to the largest one reached; 1 where that range is empty."""
+    worst = dict.fromkeys(TP_ERRORS, 1.0)  # where there is nothing to measure
     if num_gt == 0 or not tp.any():
-        return dict.fromkeys(TP_ERRORS, 1.0)
+        return worst
     p, g = map(np.array, zip(*pairs))  # (TP, 10) predictions, (TP, 9) ground truths
     d = p[:, :9] - g  # (TP, 9)
     size_p, size_g = p[:, 3:6], g[:, 3:6]  # (TP, 3): length, width, height
@@ -2271,11 +2268,11 @@ def tp_errors(tp, scores, pairs, num_gt):
     conf = np.interp(RECALLS, tp.cumsum() / num_gt, scores, right=0)  # score at each recall
     last = max(conf.nonzero()[0], default=0)
     if last < FIRST_RECALL:
-        return dict.fromkeys(TP_ERRORS, 1.0)
+        return worst
     out = {}
     for name, e in zip(TP_ERRORS, errors):
         running = e.cumsum() / np.arange(1, len(e) + 1)
-        at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
+        at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]  # the running mean at each recall
         out[name] = float(at_recall[FIRST_RECALL : last + 1].mean())
     return out
 
@@ -2305,9 +2302,8 @@ def decode_motion(out, min_score=0.3, vehicle=0.5):
     occupied = out[:, :T].sigmoid() > vehicle  # (B, T, H, W)
     score = out[:, T].sigmoid()
     peaks = local_maxima(score) & (score > min_score)  # (B, H, W)
-
     xy = torch.stack(torch.meshgrid(torch.arange(W), torch.arange(H), indexing="xy"))  # (2, H, W): cells' x, y
-    ids = torch.zeros(occupied.shape, dtype=torch.int64)
+    ids = torch.zeros_like(occupied, dtype=torch.int64)
     for b in range(len(out)):
         centres = peaks[b].nonzero().flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
         if len(centres):
@@ -2386,8 +2382,8 @@ def shift_cells(grid, dx, dy):
     """grid (..., H, W) moved by dx cells along x (W) and dy cells along y (H), |dx| <= W and |dy| <= H; zeros
     where it moves off."""
     H, W = grid.shape[-2:]
-    padded = np.pad(grid, [(0, 0)] * (grid.ndim - 2) + [(H, H), (W, W)])  # (..., 3H, 3W): zeros a grid wide round it
-    return padded[..., H - dy : 2 * H - dy, W - dx : 2 * W - dx]
+    # padded to (..., 3H, 3W) with zeros a grid wide round it
+    return np.pad(grid, [(0, 0)] * (grid.ndim - 2) + [(H, H), (W, W)])[..., H - dy : 2 * H - dy, W - dx : 2 * W - dx]
 
 
 def moving_boxes(boxes):
@@ -2530,7 +2526,6 @@ def fit_motion_thresholds(model, data, device):
     out = predict(model, part, device)
     ids = part["motion"]  # (S, T, H, W)
     vehicle = best_threshold(out[:, : ids.shape[1]].sigmoid().numpy(), ids > 0)
-
     centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), ids)["vpq"])
     return float(centre), vehicle
 
