@@ -1602,19 +1602,19 @@ def frustum_points(cfg: Config, intrinsics, cam2ego):
     and LSS implementations differ on where a cell sits too.)
     """
     if intrinsics.shape[-2:] != (3, 3) or cam2ego.shape != (*intrinsics.shape[:-2], 4, 4):
-        got = f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
-        raise ValueError(f"frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; {got}")
+        raise ValueError(
+            "frustum_points expects intrinsics (..., N, 3, 3), cam2ego (..., N, 4, 4), same N...; "
+            f"got {tuple(intrinsics.shape)} and {tuple(cam2ego.shape)}"
+        )
     s = FEATURE_STRIDE
-    h, w = cfg.feature_size
-    like = dict(device=intrinsics.device, dtype=intrinsics.dtype)
-    depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins, **like) + 0.5) * cfg.depth_bins[2]  # (Dd,)
-    centre = lambda n: s * torch.arange(n, **like) + (s - 1) / 2  # of the cells' pixels, along one axis
-    vv, uu = torch.meshgrid(centre(h), centre(w), indexing="ij")
+    depth = cfg.depth_bins[0] + (torch.arange(cfg.num_depth_bins).to(intrinsics) + 0.5) * cfg.depth_bins[2]  # (Dd,)
+    centre = lambda n: s * torch.arange(n).to(intrinsics) + (s - 1) / 2  # of the cells' pixels, along one axis
+    vv, uu = torch.meshgrid(*map(centre, cfg.feature_size), indexing="ij")  # (h, w) each
     pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)  # (h, w, 3) homogeneous pixel centres
     rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(intrinsics), pix)  # (..., N, h, w, 3), z = 1
-    pts = rays[..., None, :, :, :] * depth[:, None, None, None]  # (..., N, Dd, h, w, 3) camera frame
-    rotated = torch.einsum("...ij,...dhwj->...dhwi", cam2ego[..., :3, :3], pts)  # (..., N, Dd, h, w, 3)
-    return rotated + cam2ego[..., None, None, None, :3, 3]  # ego frame
+    pts = rays.unsqueeze(-4) * depth[:, None, None, None]  # (..., N, Dd, h, w, 3) camera frame
+    # rotated (..., N, Dd, h, w, 3), then moved: ego frame
+    return torch.einsum("...ij,...dhwj->...dhwi", cam2ego[..., :3, :3], pts) + cam2ego[..., None, None, None, :3, 3]
 
 
 def splat(features, points, cfg: Config):
@@ -1627,8 +1627,10 @@ def splat(features, points, cfg: Config):
     cell below each lower bound, in the first cell; floor drops them.
     """
     if features.dim() != 3 or points.shape != (*features.shape[:2], 3):
-        got = f"got features {tuple(features.shape)} and points {tuple(points.shape)}"
-        raise ValueError(f"splat expects features (B, P, C) and points (B, P, 3) with the same B and P; {got}")
+        raise ValueError(
+            "splat expects features (B, P, C) and points (B, P, 3) with the same B and P; "
+            f"got features {tuple(features.shape)} and points {tuple(points.shape)}"
+        )
     B, _, C = features.shape
     D, H, W = cfg.grid_shape
     idx = torch.floor((points - points.new_tensor(cfg.pc_range[:3])) / points.new_tensor(cfg.voxel_size)).long()
@@ -1647,14 +1649,16 @@ def warp_bev(bev, past2now, cfg: Config):
     zeros where the past grid does not reach. BEV is flat: only the yaw and the
     x, y translation of past2now are used."""
     if bev.dim() != 4 or past2now.shape != (len(bev), 4, 4):
-        shapes = f"{tuple(bev.shape)} and {tuple(past2now.shape)}"
-        raise ValueError(f"warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); got {shapes}")
+        raise ValueError(
+            "warp_bev expects bev (B, C, H, W) and past2now (B, 4, 4); "
+            f"got {tuple(bev.shape)} and {tuple(past2now.shape)}"
+        )
     eye = torch.eye(4).to(past2now)
     R, t = past2now[:, :3, :3], past2now[:, :3, 3]
     if (R @ R.mT - eye[:3, :3]).abs().max() > 1e-4 or (past2now[:, 3] - eye[3]).abs().max() > 1e-6:
         raise ValueError("past2now must be rigid transforms: an orthonormal rotation, a translation, last row 0 0 0 1")
     x0, y0, _, x1, y1, _ = cfg.pc_range
-    p = bev.new_tensor(voxel_centers(cfg)[0, :, :, :2])  # (H, W, 2): cell centres
+    p = bev.new_tensor(voxel_centers(cfg)[0, ..., :2])  # (H, W, 2): cell centres
     q = (p - t[:, None, None, :2].to(bev.dtype)) @ R[:, None, :2, :2].to(bev.dtype)  # (B, H, W, 2): R^T (p - t)
     grid = torch.stack([(q[..., 0] - x0) / (x1 - x0), (q[..., 1] - y0) / (y1 - y0)], -1) * 2 - 1  # W indexes x, H y
     return F.grid_sample(bev, grid, align_corners=False)  # (B, C, H, W); bilinear, zeros off the grid
@@ -1664,18 +1668,25 @@ def lift_splat(depth_logits, context, intrinsics, cam2ego, cfg: Config):
     """The LSS view transform: depth logits (B, N, Dd, h, w) and context features (B, N, C, h, w) of every
     camera -> BEV features (B, C, H, W). Each feature goes to every depth bin along its cell's ray, weighted by
     the bin's probability (the lift, an outer product), and is summed into the BEV cell under it (the splat)."""
-    B, C = context.shape[0], context.shape[2]
     lifted = depth_logits.softmax(2)[:, :, :, None] * context[:, :, None]  # (B, N, Dd, C, h, w)
-    lifted = lifted.movedim(3, -1)  # (B, N, Dd, h, w, C)
     points = frustum_points(cfg, intrinsics, cam2ego)  # (B, N, Dd, h, w, 3)
-    return splat(lifted.reshape(B, -1, C), points.reshape(B, -1, 3), cfg)  # (B, C, H, W)
+    # (B, N, Dd, h, w, C) and (B, N, Dd, h, w, 3), flattened to (B, N*Dd*h*w, ...) -> (B, C, H, W)
+    return splat(lifted.movedim(3, -1).flatten(1, -2), points.flatten(1, -2), cfg)
+
+
+def upsample_cat(x, skip):
+    """skip (B, c, h, w) and x upsampled bilinearly to its (h, w), concatenated on the channels: (B, c + c_x, h, w)."""
+    return torch.cat([skip, F.interpolate(x, size=skip.shape[-2:], mode="bilinear")], 1)
 
 
 def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2, kernel=3):
     """A convolution padded to keep the size (at stride 1), batch norm, ReLU."""
     padding = dilation * (kernel // 2)
-    conv = (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False)
-    return nn.Sequential(conv, (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False),
+        (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out),
+        nn.ReLU(inplace=True),
+    )
 
 
 class ImageEncoder(nn.Module):
@@ -1698,8 +1709,8 @@ class ImageEncoder(nn.Module):
         self.num_bins = cfg.num_depth_bins
 
     def forward(self, x):
-        out = self.head(self.trunk(x))  # (B*N, Dd + C, h, w)
-        return out.tensor_split([self.num_bins], 1)  # (B*N, Dd, h, w), (B*N, C, h, w)
+        # (B*N, Dd + C, h, w) -> (B*N, Dd, h, w), (B*N, C, h, w)
+        return self.head(self.trunk(x)).tensor_split([self.num_bins], 1)
 
 
 class BEVEncoder(nn.Module):
@@ -1721,10 +1732,8 @@ class BEVEncoder(nn.Module):
         x0 = self.inp(x)  # (B, c, H, W)
         x1 = self.down1(x0)  # (B, c, H/2, W/2)
         x2 = self.down2(x1)  # (B, c, H/4, W/4)
-        up = F.interpolate(x2, size=x1.shape[-2:], mode="bilinear")  # (B, c, H/2, W/2)
-        x1 = self.up1(torch.cat([x1, up], 1))  # (B, c, H/2, W/2)
-        up = F.interpolate(x1, size=x0.shape[-2:], mode="bilinear")  # (B, c, H, W)
-        return self.up0(torch.cat([x0, up], 1))  # (B, C' * D, H, W)
+        x1 = self.up1(upsample_cat(x2, x1))  # (B, 2c, H/2, W/2) -> (B, c, H/2, W/2)
+        return self.up0(upsample_cat(x1, x0))  # (B, 2c, H, W) -> (B, C' * D, H, W)
 
 
 class Encoder(nn.Module):
@@ -1745,32 +1754,28 @@ class Encoder(nn.Module):
         # The BEV cells' (x, y) centres, scaled to [-1, 1], as two extra input channels: a fixed positional
         # encoding (BEVFormer learns one), so that the encoder can tell near from far and ahead from behind.
         _, H, W = cfg.grid_shape
-        y, x = torch.meshgrid(torch.linspace(-1, 1, H), torch.linspace(-1, 1, W), indexing="ij")
-        self.register_buffer("bev_coords", torch.stack([x, y])[None], persistent=False)  # (1, 2, H, W)
+        xy = torch.meshgrid(torch.linspace(-1, 1, W), torch.linspace(-1, 1, H), indexing="xy")  # 2 x (H, W)
+        self.register_buffer("bev_coords", torch.stack(xy)[None], persistent=False)  # (1, 2, H, W)
 
     def frame_bev(self, images, intrinsics, cam2ego):
         """One keyframe's six images (B, N, 3, Hi, Wi) -> its BEV features (B, C, H, W), in its own ego frame,
         and the cameras' depth logits (B*N, Dd, h, w)."""
         cameras = lambda x: x.unflatten(0, images.shape[:2])  # (B*N, ...) -> (B, N, ...)
         depth_logits, context = self.image_encoder(images.flatten(0, 1))  # (B*N, Dd, h, w), (B*N, C, h, w)
-        bev = lift_splat(cameras(depth_logits), cameras(context), intrinsics, cam2ego, self.cfg)  # (B, C, H, W)
-        return bev, depth_logits
+        # (B, C, H, W), (B*N, Dd, h, w)
+        return lift_splat(cameras(depth_logits), cameras(context), intrinsics, cam2ego, self.cfg), depth_logits
 
     def forward(self, images, intrinsics, cam2ego, past2now):
         cfg = self.cfg
         h = cfg.history_frames
         B, frames = images.shape[:2]
-        shapes = dict(
-            images=(frames, 6, 3, *cfg.image_size), intrinsics=(6, 3, 3), cam2ego=(6, 4, 4), past2now=(frames - 1, 4, 4)
-        )
-        for name, x in zip(shapes, (images, intrinsics, cam2ego, past2now)):
-            if x.shape != (B, *shapes[name]):
-                expected = ", ".join(map(str, shapes[name]))
-                raise ValueError(f"{name}: expected shape (B, {expected}), got {tuple(x.shape)}")
+        shapes = ((frames, 6, 3, *cfg.image_size), (6, 3, 3), (6, 4, 4), (frames - 1, 4, 4))  # of INPUTS, after B
+        for name, x, shape in zip(INPUTS, (images, intrinsics, cam2ego, past2now), shapes):
+            if x.shape != (B, *shape):
+                raise ValueError(f"{name}: expected shape (B, {', '.join(map(str, shape))}), got {tuple(x.shape)}")
         if frames < 1 + h:
             raise ValueError(f"images hold {frames} keyframe(s) per sample; history_frames = {h} needs {1 + h}")
-        images = images[:, frames - 1 - h :]  # the latest 1 + h keyframes
-        past2now = past2now[:, frames - 1 - h :]
+        images = images[:, -1 - h :]  # the latest 1 + h keyframes
         if cfg.blind:
             images = torch.zeros_like(images)
         bev, depth_logits = self.frame_bev(images[:, -1], intrinsics, cam2ego)  # (B, C, H, W), now
@@ -1778,7 +1783,8 @@ class Encoder(nn.Module):
             with torch.no_grad():  # past keyframes run without gradient, as in BEVDet4D: a quarter of the step's time
                 rig = [x.repeat_interleave(h, 0) for x in (intrinsics, cam2ego)]  # each sample's rig once per frame
                 past = self.frame_bev(images[:, :-1].flatten(0, 1), *rig)[0]  # (B*h, C, H, W), each in its ego frame
-                past = warp_bev(past, past2now.flatten(0, 1), cfg).unflatten(0, (B, h)).flatten(1, 2)  # (B, h*C, H, W)
+                # warped into the current ego frame: (B*h, C, H, W) -> (B, h*C, H, W)
+                past = warp_bev(past, past2now[:, -h:].flatten(0, 1), cfg).unflatten(0, (B, h)).flatten(1, 2)
             bev = torch.cat([past, bev], 1)  # (B, (h + 1) C, H, W), oldest first
         bev = torch.cat([bev, self.bev_coords.expand(B, -1, -1, -1)], 1)  # (B, (h + 1) C + 2, H, W)
         return self.bev_encoder(bev), depth_logits  # (B, C' * D, H, W), (B*N, Dd, h, w) of the current keyframe
@@ -1799,9 +1805,9 @@ class OccupancyDecoder(nn.Module):
         self.mlp = nn.Sequential(nn.Conv3d(2 * c, 2 * c, 1), nn.ReLU(inplace=True), nn.Conv3d(2 * c, T, 1))
 
     def forward(self, bev):
-        x = bev.unflatten(1, (-1, self.D))  # (B, C', D, H, W)
-        # channels-last only changes the memory layout: CPU 3D convolutions run ~1.7x faster in it
-        x = self.convs(x.contiguous(memory_format=torch.channels_last_3d))  # (B, 2C', D, H, W)
+        # (B, C', D, H, W) -> (B, 2C', D, H, W); channels-last only changes the memory layout: CPU 3D convolutions
+        # run ~1.7x faster in it
+        x = self.convs(bev.unflatten(1, (-1, self.D)).contiguous(memory_format=torch.channels_last_3d))
         return self.mlp(x).contiguous()  # (B, T, D, H, W): the channels become the T frames
 
 
@@ -1876,8 +1882,7 @@ def focal_loss(logits, targets, alpha=0.25, gamma=2.0):
     targets = targets.to(logits.dtype)
     log_pt = -F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
-    loss = -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt)
-    return loss.mean()
+    return -(alpha_t * (1 - log_pt.exp()) ** gamma * log_pt).mean()
 
 
 def class_weights(semantic):
@@ -1968,8 +1973,7 @@ def motion_loss(out, ids):
     centres now, and L1 on the offsets, weighted 0.1; out (B, 3T + 1, H, W)."""
     T = ids.shape[1]
     occupied, heat, offset, valid = (torch.tensor(a, device=out.device) for a in motion_targets(ids))
-    pos = out.new_tensor(2.0)
-    seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=pos)
+    seg = F.binary_cross_entropy_with_logits(out[:, :T], occupied.to(out.dtype), pos_weight=out.new_tensor(2.0))
     pred = out[:, T + 1 :].unflatten(1, (T, 2)).movedim(2, -1)  # (B, T, H, W, 2)
     reg = F.l1_loss(pred[valid], offset.movedim(2, -1)[valid]) if valid.any() else 0.0
     return seg + heatmap_focal_loss(out[:, T], heat) + 0.1 * reg  # offsets of up to ~10 cells: 0.1 keeps them in scale
@@ -2011,7 +2015,7 @@ def join_process_group(device, timeout=DDP_TIMEOUT):
     return f"cuda:{os.environ['LOCAL_RANK']}" if cuda else device
 
 
-def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", log_every=25, after_step=None):
+def train(model, loss_fn, data, steps, cfg: Config, device, name, log_every, after_step=None):
     """AdamW on `loss_fn(model, data, idx) -> scalar` for `steps` steps of
     cfg.batch_size samples, in shuffled epochs; after_step(step, model), if
     given, is called after every step. Returns the loss history. Under
@@ -2022,7 +2026,7 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
     model.to(device).train()
     rank, world = distributed()
     net = model if world == 1 else nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    opt = torch.optim.AdamW(model.parameters(), cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=max(steps, 1), pct_start=0.15)
     gen = np.random.default_rng(cfg.seed)
     n = len(data["images"])
@@ -2040,9 +2044,11 @@ def train(model, loss_fn, data, steps, cfg: Config, device="cpu", name="train", 
         if after_step:
             after_step(step, model)
         if log_every and (step % log_every == 0 or step == steps):
-            loss_avg = np.mean(history[-log_every:])
-            seconds = time.time() - start
-            print(f"  {name} step {step:4d}/{steps}  loss {loss_avg:.4f}  {seconds:5.1f}s", flush=True)
+            print(
+                f"  {name} step {step:4d}/{steps}  loss {np.mean(history[-log_every:]):.4f}"
+                f"  {time.time() - start:5.1f}s",
+                flush=True,
+            )
     return history
 
 
@@ -2145,7 +2151,7 @@ def load_checkpoint(path, cfg: Config):
 
 def encoder_state(model):
     """The weights that transfer: image encoder, view transform and BEV encoder."""
-    return {k.removeprefix("encoder."): v for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    return dict(model.encoder.state_dict())  # the entries of model.state_dict() under "encoder.", without it
 
 
 # ---- 10. Metrics ------------------------------------------------------------
@@ -2155,8 +2161,7 @@ def encoder_state(model):
 def predict(model, data, device="cpu"):
     """Model outputs for every sample of `data`, in batches of 8, concatenated on the CPU."""
     model.to(device).eval()
-    starts = range(0, len(data["images"]), 8)
-    return torch.cat([model(to_device(data, slice(i, i + 8), device)).cpu() for i in starts])
+    return torch.cat([model(to_device(data, slice(i, i + 8), device)).cpu() for i in range(0, len(data["images"]), 8)])
 
 
 def iou(pred, target, mask=None):
@@ -2164,17 +2169,26 @@ def iou(pred, target, mask=None):
     if mask is not None:
         pred, target = pred & mask, target & mask
     union = np.sum(pred | target)
-    return float(np.sum(pred & target) / union) if union else float("nan")
+    return float(np.sum(pred & target) / union) if union else math.nan
+
+
+def confusion(true, pred, n):
+    """(n, n) counts of the cells of each [true, predicted] pair of labels in [0, n); int64 labels."""
+    return np.bincount(true.ravel() * n + pred.ravel(), minlength=n * n).reshape(n, n)
 
 
 def semantic_metrics(pred, target):
     """Per-class IoU from the confusion matrix summed over the held-out set;
     mIoU averages the non-empty classes."""
-    K = len(CLASSES)
-    conf = np.bincount(target.ravel().astype(np.int64) * K + pred.ravel(), minlength=K * K).reshape(K, K)
+    conf = confusion(target.astype(np.int64), pred, len(CLASSES))
     tp = np.diag(conf)
     ious = (tp / np.maximum(conf.sum(0) + conf.sum(1) - tp, 1))[1:]  # the non-empty classes
     return dict(miou=float(ious.mean()), per_class_iou=dict(zip(CLASSES[1:], ious.tolist())))
+
+
+def local_maxima(score):
+    """(B, H, W) -> (B, H, W) bool: the cells that are the maximum of their 3x3 neighbourhood."""
+    return score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]
 
 
 def decode_boxes(out, cfg: Config, top_k=30):
@@ -2182,7 +2196,7 @@ def decode_boxes(out, cfg: Config, top_k=30):
     values and a score. Peaks are cells that are the maximum of their 3x3
     neighbourhood (the "NMS" of CenterPoint); the top_k scores are kept."""
     score = out[:, 0].sigmoid()
-    peaks = score * (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0])  # (B, H, W)
+    peaks = score * local_maxima(score)  # (B, H, W)
     _, H, W = cfg.grid_shape
     results = []
     for b in range(len(out)):
@@ -2214,7 +2228,8 @@ def match_boxes(preds, gts, threshold):
     pairs = []
     for score, i, j in order:
         p, g = preds[i][j], gts[i]
-        dist = np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])) if len(g) else np.array([np.inf])
+        # one inf after the boxes, so that a sample without any has an argmin, never below the threshold
+        dist = np.append(np.where(taken[i], np.inf, np.hypot(g[:, 0] - p[0], g[:, 1] - p[1])), np.inf)
         k = int(dist.argmin())
         if dist[k] < threshold:
             taken[i][k] = True
@@ -2235,8 +2250,8 @@ def average_precision(tp, num_gt):
     so that a perfect detector scores 1."""
     if num_gt == 0 or not tp.any():
         return 0.0
-    ctp, cfp = tp.cumsum(), np.cumsum(~tp)
-    prec = np.interp(RECALLS, ctp / num_gt, ctp / (ctp + cfp), right=0)
+    ctp = tp.cumsum()
+    prec = np.interp(RECALLS, ctp / num_gt, ctp / np.arange(1, len(tp) + 1), right=0)  # TPs / predictions so far
     prec = np.clip(prec[FIRST_RECALL:] - MIN_PRECISION, 0, None)
     return float(prec.mean() / (1 - MIN_PRECISION))
 
@@ -2249,24 +2264,27 @@ def tp_errors(tp, scores, pairs, num_gt):
     over the TPs in score order, read off at the 101 RECALLS through the score
     reached there, and averaged over the recalls above min_recall (from
     FIRST_RECALL) up to the largest one reached; 1 where that range is empty."""
+    worst = dict.fromkeys(TP_ERRORS, 1.0)  # where there is nothing to measure
     if num_gt == 0 or not tp.any():
-        return dict.fromkeys(TP_ERRORS, 1.0)
+        return worst
     p, g = map(np.array, zip(*pairs))  # (TP, 10) predictions, (TP, 9) ground truths
     d = p[:, :9] - g  # (TP, 9)
     size_p, size_g = p[:, 3:6], g[:, 3:6]  # (TP, 3): length, width, height
     inter = np.minimum(size_p, size_g).prod(1)  # the boxes aligned on centre and heading
-    translation = np.hypot(d[:, 0], d[:, 1])
-    scale = 1 - inter / (size_p.prod(1) + size_g.prod(1) - inter)
-    orientation = abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi)
-    velocity = np.hypot(d[:, 7], d[:, 8])
+    errors = (  # (TP,) each, in the order of TP_ERRORS
+        np.hypot(d[:, 0], d[:, 1]),  # translation, m
+        1 - inter / (size_p.prod(1) + size_g.prod(1) - inter),  # scale: 1 - IoU
+        abs((d[:, 6] + np.pi) % (2 * np.pi) - np.pi),  # orientation, rad
+        np.hypot(d[:, 7], d[:, 8]),  # velocity, m/s
+    )
     conf = np.interp(RECALLS, tp.cumsum() / num_gt, scores, right=0)  # score at each recall
     last = max(conf.nonzero()[0], default=0)
     if last < FIRST_RECALL:
-        return dict.fromkeys(TP_ERRORS, 1.0)
+        return worst
     out = {}
-    for name, e in zip(TP_ERRORS, (translation, scale, orientation, velocity)):
+    for name, e in zip(TP_ERRORS, errors):
         running = e.cumsum() / np.arange(1, len(e) + 1)
-        at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]
+        at_recall = np.interp(conf[::-1], scores[tp][::-1], running[::-1])[::-1]  # the running mean at each recall
         out[name] = float(at_recall[FIRST_RECALL : last + 1].mean())
     return out
 
@@ -2281,8 +2299,7 @@ def detection_metrics(preds, gts):
     aps = {str(d): average_precision(match_boxes(preds, gts, d)[0], num_gt) for d in DIST_THRESHOLDS}
     err = tp_errors(*match_boxes(preds, gts, 2.0), num_gt)
     m_ap = float(np.mean(list(aps.values())))
-    nds = (5 * m_ap + sum(1 - min(1.0, e) for e in err.values())) / 9
-    return dict(map=m_ap, nds=nds, ap=aps, **err)
+    return dict(map=m_ap, nds=(5 * m_ap + sum(1 - min(1.0, e) for e in err.values())) / 9, ap=aps, **err)
 
 
 def decode_motion(out, min_score=0.3, vehicle=0.5):
@@ -2296,15 +2313,14 @@ def decode_motion(out, min_score=0.3, vehicle=0.5):
     H, W = out.shape[-2:]
     occupied = out[:, :T].sigmoid() > vehicle  # (B, T, H, W)
     score = out[:, T].sigmoid()
-    peaks = (score == F.max_pool2d(score[:, None], 3, 1, 1)[:, 0]) & (score > min_score)  # (B, H, W)
+    peaks = local_maxima(score) & (score > min_score)  # (B, H, W)
     xy = torch.stack(torch.meshgrid(torch.arange(W), torch.arange(H), indexing="xy"))  # (2, H, W): cells' x, y
-    ids = torch.zeros(occupied.shape, dtype=torch.int64)
+    ids = torch.zeros_like(occupied, dtype=torch.int64)
     for b in range(len(out)):
         centres = peaks[b].nonzero().flip(1).to(out.dtype)  # (n, 2) as (x, y) cells
         if len(centres):
-            offset = out[b, T + 1 :].unflatten(0, (T, 2))  # (T, 2, H, W)
-            pointed = (xy + offset).movedim(1, -1)  # (T, H, W, 2): where each cell's offset points
-            nearest = torch.cdist(pointed.reshape(-1, 2), centres).argmin(1).view(T, H, W)
+            pointed = xy + out[b, T + 1 :].unflatten(0, (T, 2))  # (T, 2, H, W): where each cell's offset points
+            nearest = torch.cdist(pointed.movedim(1, -1).reshape(-1, 2), centres).argmin(1).view(T, H, W)
             ids[b] = torch.where(occupied[b], nearest + 1, 0)
     return ids.numpy()
 
@@ -2323,9 +2339,9 @@ def motion_metrics(pred, true):
         last_match = {}  # true id -> the predicted id it was last matched to, in this sample
         for p, g in zip(pred_seq.astype(np.int64), true_seq.astype(np.int64)):
             n = max(p.max(), g.max()) + 1
-            inter = np.bincount(g.ravel() * n + p.ravel(), minlength=n * n).reshape(n, n)  # [true id, predicted id]
-            union = inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter
-            ious = inter / np.maximum(union, 1)  # 0 where the union is empty: so is the intersection
+            inter = confusion(g, p, n)  # [true id, predicted id]
+            # inter / union, 0 where the union is empty: so is the intersection
+            ious = inter / np.maximum(inter.sum(1, keepdims=True) + inter.sum(0, keepdims=True) - inter, 1)
             ious[0, :] = ious[:, 0] = 0  # background is not an instance
             for t, q in np.argwhere(ious > 0.5):  # at most one per instance
                 if last_match.get(t, q) == q:  # else an identity switch
@@ -2334,8 +2350,10 @@ def motion_metrics(pred, true):
             instances += len(np.unique(g[g > 0])) + len(np.unique(p[p > 0]))
     # every true instance is a TP or an FN and every predicted one a TP or an FP (a switch is one FP and one FN),
     # so TP + FP / 2 + FN / 2 = (true + predicted instances) / 2
-    vpq = float(matched_iou / max(instances / 2, 1.0))
-    return dict(iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])], vpq=vpq)
+    return dict(
+        iou=[iou(pred[:, k] > 0, true[:, k] > 0) for k in range(true.shape[1])],
+        vpq=float(matched_iou / max(instances / 2, 1.0)),
+    )
 
 
 THRESHOLDS = np.arange(0.05, 0.95, 0.05)  # the probability thresholds that fitting chooses from
@@ -2365,18 +2383,19 @@ def cell_geometry(cfg: Config):
     """What moved_present and motion_slope measure boxes against: the cells' centres (H, W, 2) in x and y, m; half
     a cell's diagonal, m, by which a box is widened to reach every cell it touches; and the smear of the fused
     keyframes, s: the fused target spreads a car over +-smear."""
-    cells = voxel_centers(cfg)[0, ..., :2]
-    grow = math.hypot(*cfg.voxel_size[:2]) / 2
-    smear = (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt
-    return cells, grow, smear
+    return (
+        voxel_centers(cfg)[0, ..., :2],  # cells
+        math.hypot(*cfg.voxel_size[:2]) / 2,  # grow
+        (cfg.fused_keyframes - 1) / 2 * cfg.keyframe_dt,  # smear
+    )
 
 
 def shift_cells(grid, dx, dy):
     """grid (..., H, W) moved by dx cells along x (W) and dy cells along y (H), |dx| <= W and |dy| <= H; zeros
     where it moves off."""
     H, W = grid.shape[-2:]
-    padded = np.pad(grid, [(0, 0)] * (grid.ndim - 2) + [(H, H), (W, W)])  # (..., 3H, 3W): zeros a grid wide round it
-    return padded[..., H - dy : 2 * H - dy, W - dx : 2 * W - dx]
+    # padded to (..., 3H, 3W) with zeros a grid wide round it
+    return np.pad(grid, [(0, 0)] * (grid.ndim - 2) + [(H, H), (W, W)])[..., H - dy : 2 * H - dy, W - dx : 2 * W - dx]
 
 
 def moving_boxes(boxes):
@@ -2485,14 +2504,15 @@ def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     held = prob[:, :1].repeat(T, 1)
     rows = {}  # name -> (the voxels its IoU scores, the occupancy its motion slope follows)
     if objective == "4d":
-        rows["forecast"] = (prob > np.array(thresholds)[None, :, None, None, None], prob)
+        rows["forecast"] = (prob > np.array(thresholds)[:, None, None, None], prob)  # thresholds of each horizon
     rows["held still"] = (held > thresholds[0], held)
     references = {
         ORACLE: moved_present(eval_data, model.cfg),
         STATIC: occ[:, :1].repeat(T, 1),
         FULL: np.ones_like(occ),
     }
-    rows.update({name: (ref, ref) for name, ref in references.items()})  # a reference's voxels are its mass too
+    for name, ref in references.items():
+        rows[name] = (ref, ref)  # a reference's voxels are its mass too
     scores = {  # IoU and moving-object IoU per horizon, and the motion slope
         name: dict(
             iou=[iou(pred[:, k], occ[:, k]) for k in range(T)],
@@ -2517,8 +2537,7 @@ def fit_motion_thresholds(model, data, device):
     part = {k: v[:32] for k, v in data.items()}
     out = predict(model, part, device)
     ids = part["motion"]  # (S, T, H, W)
-    prob = out[:, : ids.shape[1]].sigmoid().numpy()
-    vehicle = best_threshold(prob, ids > 0)
+    vehicle = best_threshold(out[:, : ids.shape[1]].sigmoid().numpy(), ids > 0)
     centre = max(THRESHOLDS, key=lambda th: motion_metrics(decode_motion(out, th, vehicle), ids)["vpq"])
     return float(centre), vehicle
 
