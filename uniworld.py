@@ -2491,8 +2491,8 @@ def evaluate_pretraining(model, train_data, eval_data, device, objective="4d"):
     its own present held still (its "now" probabilities, with its "now"
     threshold, copied to every horizon: Cam4DOcc's static world, the baseline a
     forecast has to beat to show it learnt motion); and of three references:
-    the oracle (the true present moved by the boxes' velocities, the best a
-    forecast could do), the true present copied forward (ground truth, not a
+    the oracle (the true present moved by the boxes' velocities: what knowing
+    every speed makes of the present), the true present copied forward (ground truth, not a
     rival) and all occupied. The slope follows the probabilities, the IoU their
     thresholded voxels. A model pre-trained on the "3d" objective has no
     forecast, only its present held still. Returns {name: metrics}, the
