@@ -74,8 +74,15 @@ from torch.utils.flop_counter import FlopCounterMode
 CLASSES = ("empty", "road", "sidewalk", "terrain", "building", "vegetation", "vehicle")
 EMPTY, ROAD, SIDEWALK, TERRAIN, BUILDING, VEGETATION, VEHICLE = range(len(CLASSES))
 CLASS_COLORS = np.array(  # one RGB row per class
-    [[1, 1, 1], [0.35, 0.35, 0.38], [0.72, 0.7, 0.66], [0.45, 0.62, 0.3], [0.8, 0.45, 0.3], [0.1, 0.5, 0.15]]
-    + [[0.15, 0.35, 0.9]]
+    [
+        [1, 1, 1],
+        [0.35, 0.35, 0.38],
+        [0.72, 0.7, 0.66],
+        [0.45, 0.62, 0.3],
+        [0.8, 0.45, 0.3],
+        [0.1, 0.5, 0.15],
+        [0.15, 0.35, 0.9],
+    ]
 )
 FEATURE_STRIDE = 4  # image pixels per feature-map cell along each axis: the image encoder's two stride-2 convolutions
 
@@ -289,9 +296,9 @@ def make_scene(cfg: Config, seed):
     def add(s, l, size, color, cls, yaw=0.0, speed=0.0):
         boxes.append((s, l, *size, yaw, speed, *color, cls))
 
-    def paint():
-        """A random car colour."""
-        return PAINTS[rng.integers(len(PAINTS))]
+    def add_car(s, l, speed=0.0):
+        """A car in a random paint, facing its traffic: towards +s right of the road (l < 0), -s left of it."""
+        add(s, l, CAR_SIZE, PAINTS[rng.integers(len(PAINTS))], VEHICLE, (l > 0) * math.pi, speed)
 
     def draw_speed(direction):
         """A moving car's velocity along s: standing in traffic with probability STOPPED."""
@@ -302,7 +309,6 @@ def make_scene(cfg: Config, seed):
     t0 = -4 * cfg.keyframe_dt
     t1 = (cfg.keyframes_per_scene + cfg.future_frames + 2) * cfg.keyframe_dt
     for side in (-1, 1):  # right (l < 0) and left (l > 0) of the road
-        facing = (side > 0) * math.pi  # the yaw of a car to the road: cars face their traffic (right-hand traffic)
         parking = rng.random() < 0.6
         road = lanes * width + parking * PARKING_WIDTH  # |l| where this side's road ends
         sidewalk = road + rng.uniform(2.0, 4.0)  # and its sidewalk
@@ -319,7 +325,7 @@ def make_scene(cfg: Config, seed):
             s += length + rng.uniform(0.5, 5)
         for s in np.arange(start, end, CAR_SIZE[0] + 3.5) + rng.uniform(0, 3):  # parked cars face their traffic
             if parking and rng.random() < 0.6:
-                add(s, side * (lanes * width + PARKING_WIDTH / 2), CAR_SIZE, paint(), VEHICLE, facing)
+                add_car(s, side * (lanes * width + PARKING_WIDTH / 2))
         s = start + rng.uniform(0, 10)
         while s < end:  # trees on the sidewalk: a trunk box and a crown sphere
             l = side * (road + (sidewalk - road) * rng.uniform(0.5, 0.85))
@@ -327,22 +333,21 @@ def make_scene(cfg: Config, seed):
             add(s, l, (0.35, 0.35, 2.4), (0.40, 0.28, 0.18), VEGETATION)
             s += rng.uniform(7, 16)
         for i in range(lanes):  # moving cars: a chain ahead of an anchor car (the ego in its lane) and one behind it
-            direction = -side  # right-hand traffic
             l = side * (i + 0.5) * width
             ego = side < 0 and i == ego_index
-            anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), draw_speed(direction))
+            anchor = (0.0, ego_speed) if ego else (rng.uniform(-20, 20), draw_speed(-side))
             if not ego:
-                add(anchor[0], l, CAR_SIZE, paint(), VEHICLE, facing, anchor[1])
+                add_car(anchor[0], l, anchor[1])
             for step in (1, -1):
                 s, v = anchor
                 while start < s < end:
-                    v_next = draw_speed(direction)
+                    v_next = draw_speed(-side)  # right-hand traffic
                     shrink = step * (v - v_next)  # how fast the gap s_front - s_rear shrinks: v_rear - v_front
                     closing = max(shrink * t1, shrink * t0)  # the most it shrinks by within [t0, t1]
                     s = s + step * (CAR_SIZE[0] + CAR_GAP + closing + rng.exponential(8.0))
                     v = v_next
                     if start < s < end:
-                        add(s, l, CAR_SIZE, paint(), VEHICLE, facing, v)
+                        add_car(s, l, v)
     b = np.array(boxes, float)  # (J, 11), the columns of `boxes`
     t = np.array(trees)  # (Q, 3)
     yaw = rng.uniform(-math.pi, math.pi)  # where the street lies in the world
@@ -422,8 +427,9 @@ def _in_cone(origin, dirs, centers, radii):
         return near
     axis /= length
     half_angle = np.arccos(np.clip(unit @ axis, -1, 1)).max()
-    angle = np.arccos(np.clip(rel @ axis / np.maximum(dist, 1e-9), -1, 1))
-    slack = np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1))
+    safe = np.maximum(dist, 1e-9)  # no division by zero
+    angle = np.arccos(np.clip(rel @ axis / safe, -1, 1))
+    slack = np.arcsin(np.clip(radii / safe, 0, 1))
     return near & ((angle - slack < half_angle) | (dist <= radii))
 
 
@@ -438,8 +444,13 @@ def cast_rays(scene: Scene, t, origin, dirs):
     R = len(dirs)
     with np.errstate(divide="ignore", invalid="ignore"):
         ground = np.where(dirs[:, 2] < 0, -origin[2] / dirs[:, 2], np.inf)  # the plane z = 0
-    normal = np.tile([0.0, 0.0, 1.0], (R, 1))
-    hit = dict(s=ground, cls=np.zeros(R, int), normal=normal, color=np.zeros((R, 3)), box=np.full(R, -1))
+    hit = dict(
+        s=ground,
+        cls=np.zeros(R, int),
+        normal=np.tile([0.0, 0.0, 1.0], (R, 1)),
+        color=np.zeros((R, 3)),
+        box=np.full(R, -1),
+    )
     _hit_boxes(scene, t, origin, dirs, hit)
     _hit_spheres(scene, origin, dirs, hit)
     on_ground = np.isfinite(hit["s"]) & (hit["cls"] == 0)
@@ -447,6 +458,16 @@ def cast_rays(scene: Scene, t, origin, dirs):
     hit["cls"][on_ground] = ground_class(scene, xy)
     hit["color"][on_ground] = _ground_texture(scene, xy, hit["cls"][on_ground])
     return tuple(hit.values())  # s, cls, normal, color, box
+
+
+def _nearer(s, hit):
+    """Ray lengths s (R, J) to J solids -> the rays r (R,) bool whose nearest solid is nearer than their hit so far,
+    its s (R',) and index (R',); hit["s"] takes those s."""
+    k = s.argmin(1)
+    s = s.min(1)
+    r = s < hit["s"]
+    hit["s"][r] = s[r]
+    return r, s[r], k[r]
 
 
 def _hit_boxes(scene: Scene, t, origin, dirs, hit):
@@ -466,20 +487,15 @@ def _hit_boxes(scene: Scene, t, origin, dirs, hit):
     s2 = (half - o_loc).T[:, None] / d
     enter = np.minimum(s1, s2)
     s_in, s_out = enter.max(0), np.maximum(s1, s2).min(0)  # (R, J'): where the ray enters and leaves the box
-    s_in = np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf)
-    k = s_in.argmin(1)  # the nearest box of every ray
-    s = s_in.min(1)
-    r = np.nonzero(s < hit["s"])[0]  # the rays whose nearest hit so far is this box
-    k = k[r]
+    r, s, k = _nearer(np.where((s_in <= s_out) & (s_in > 0), s_in, np.inf), hit)  # the rays this box is nearest on
     d_hit = d_loc[:, r, k].T  # (R', 3) local directions
     axis = enter[:, r, k].argmax(0)  # the face the ray entered by
     n_loc = np.where(np.arange(3) == axis[:, None], -np.sign(d_hit), 0.0)  # (R', 3): that face's normal, local
     j = near[k]  # the boxes hit, as indices into the scene's
     hit["normal"][r] = rotate_yaw(n_loc, yaw[k])
-    hit["s"][r] = s[r]
     hit["cls"][r] = scene.box_class[j]
     hit["box"][r] = j
-    p_loc = o_loc[k] + s[r, None] * d_hit
+    p_loc = o_loc[k] + s[:, None] * d_hit
     hit["color"][r] = _box_texture(scene.box_color[j], scene.box_class[j], n_loc, p_loc, half[k])
 
 
@@ -495,14 +511,9 @@ def _hit_spheres(scene: Scene, origin, dirs, hit):
     b = dirs @ oc.T  # (R, Q')
     disc = b**2 - a * ((oc**2).sum(1) - rad**2)
     s = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
-    s = np.where(s > 0, s, np.inf)
-    k = s.argmin(1)
-    s = s.min(1)
-    r = s < hit["s"]  # the rays whose nearest hit so far is this sphere
-    k = k[r]
-    p = origin + s[r, None] * dirs[r]
+    r, s, k = _nearer(np.where(s > 0, s, np.inf), hit)  # the rays this sphere is nearest on
+    p = origin + s[:, None] * dirs[r]
     hit["normal"][r] = (p - c[k]) / rad[k, None]
-    hit["s"][r] = s[r]
     hit["cls"][r] = VEGETATION
     hit["box"][r] = -1
     leaf = 0.8 + 0.2 * np.sin(7 * p[:, 0]) * np.sin(7 * p[:, 1] + 5 * p[:, 2])
@@ -528,10 +539,11 @@ def _box_texture(base, cls, n_loc, p_loc, half):
 def _ground_texture(scene, xy, cls):
     s, l = world_to_road(scene, xy)
     col = CLASS_COLORS[cls]  # (R', 3), a copy (fancy indexing)
-    k = np.round(np.abs(l) / scene.lane_width)  # the nearest lane boundary: 0 the centre line, `lanes` the edge line
+    off = np.abs(l)  # distance from the centre line
+    k = np.round(off / scene.lane_width)  # the nearest lane boundary: 0 the centre line, `lanes` the edge line
     dashed = (k < scene.lanes) & (s % 6.0 < 3.0) | (k == scene.lanes)
-    on_line = (np.abs(np.abs(l) - k * scene.lane_width) < 0.12) & dashed
-    marks = on_line | (np.abs(l) < 0.15)  # dashed between lanes, solid along the centre and the lanes' outer edge
+    on_line = (np.abs(off - k * scene.lane_width) < 0.12) & dashed
+    marks = on_line | (off < 0.15)  # dashed between lanes, solid along the centre and the lanes' outer edge
     col[marks & (cls == ROAD)] = [0.92, 0.92, 0.85]
     tiles = (cls == SIDEWALK) & (((s % 1.5) < 0.08) | ((l % 1.5) < 0.08))
     col[tiles] *= 0.8
@@ -622,8 +634,7 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
     t = kf * cfg.keyframe_dt
     intrinsics, cam2ego, _ = camera_rig(cfg)
     pose = ego_pose(scene, t)
-    hgt, wid = cfg.image_size
-    v, u = np.indices((hgt, wid))
+    v, u = np.indices(cfg.image_size)
     pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
     images = []
     depth = []
@@ -636,8 +647,8 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
         fog = np.exp(-z * length / 60.0)[:, None]  # 0 where nothing is hit (z = inf): all sky there
         sky = SKY * (1.0 - 0.25 * np.clip(-d[:, 2:3] / length[:, None], -1, 1))
         rgb = (color * light[:, None]) * fog + sky * (1 - fog)
-        images.append(rgb.reshape(hgt, wid, 3).transpose(2, 0, 1))
-        depth.append(z.reshape(hgt, wid))
+        images.append(rgb.reshape(*cfg.image_size, 3).transpose(2, 0, 1))
+        depth.append(z.reshape(cfg.image_size))
     frame = dict(
         intrinsics=intrinsics.astype(np.float32),
         cam2ego=cam2ego.astype(np.float32),
@@ -677,7 +688,6 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
     half = n // 2  # keyframes on either side of kf
     per = cfg.sweeps_between + 1  # sweeps per keyframe interval
     cache = {} if cache is None else cache
-    world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
     points = []
     labels = []
     for sweep in range((kf - half) * per, (kf + half) * per + 1):  # sweep i is at time i * dt / per
@@ -691,6 +701,7 @@ def fuse_lidar(scene: Scene, kf, cfg: Config, num_keyframes=None, ego_kf=None, c
             world = world + np.column_stack([v * (kf * cfg.keyframe_dt - t), np.zeros(len(v))])
         points.append(world)
         labels.append(c)
+    world2ego = np.linalg.inv(ego_pose(scene, (kf if ego_kf is None else ego_kf) * cfg.keyframe_dt))
     points = transform(world2ego, np.concatenate(points))  # world -> ego(ego_kf)
     return (points, np.concatenate(labels)) if with_labels else points
 
@@ -718,8 +729,9 @@ def occupancy_targets(scene: Scene, kf, cfg: Config, cache=None):
     """4D occupancy targets (T, D, H, W) bool: fused LiDAR at keyframes kf, kf+1,
     ..., kf+F, every one in the ego frame of keyframe kf."""
     cache = {} if cache is None else cache
-    horizons = range(1 + cfg.future_frames)  # k = 0 (now), 1, ..., F
-    return np.stack([voxelize(fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache), cfg) for k in horizons])
+    return np.stack(  # k = 0 (now), 1, ..., F
+        [voxelize(fuse_lidar(scene, kf + k, cfg, ego_kf=kf, cache=cache), cfg) for k in range(1 + cfg.future_frames)]
+    )
 
 
 MOVING_MARGIN = 2  # voxels of free space around moving objects counted by moving-object IoU
@@ -761,7 +773,7 @@ def label_grid(scene: Scene, t, ego2world, cfg: Config, moving_only=False):
     p = transform(ego2world, voxel_centers(cfg))  # (D, H, W, 3) world
     moving = np.linalg.norm(scene.box_velocity, axis=1) > 0
     g = cfg.ground_layer
-    ids = box_ids(scene, t, p, moving if moving_only else np.ones_like(moving))
+    ids = box_ids(scene, t, p, moving | (not moving_only))  # all boxes, or only the moving ones
     out = np.where(ids > 0, scene.box_class[ids - 1], EMPTY)
     if not moving_only:
         out[g] = np.where(ids[g] > 0, out[g], ground_class(scene, p[g, ..., :2]))
@@ -787,8 +799,7 @@ def moving_masks(scene: Scene, kf, cfg: Config):
     out: the road under a car is occupied whether or not the car is there."""
     pose = ego_pose(scene, kf * cfg.keyframe_dt)
     times = (kf + np.arange(1 + cfg.future_frames)) * cfg.keyframe_dt
-    filled = [label_grid(scene, t, pose, cfg, moving_only=True) > 0 for t in times]  # T x (D, H, W)
-    return widen_moving(filled, cfg)
+    return widen_moving([label_grid(scene, t, pose, cfg, moving_only=True) > 0 for t in times], cfg)
 
 
 def widen_moving(filled, cfg: Config):
@@ -806,8 +817,10 @@ def vehicle_boxes(scene: Scene, kf, cfg: Config):
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
     t = kf * cfg.keyframe_dt
-    world = (boxes_at(scene, t), 2 * scene.box_half, scene.box_yaw, scene.box_velocity)
-    return ego_boxes(ego_pose(scene, t), *world, scene.box_class == VEHICLE, cfg)
+    vehicles = scene.box_class == VEHICLE
+    return ego_boxes(
+        ego_pose(scene, t), boxes_at(scene, t), 2 * scene.box_half, scene.box_yaw, scene.box_velocity, vehicles, cfg
+    )
 
 
 def ego_boxes(ego2world, center, size, yaw, velocity, keep, cfg: Config):
@@ -905,16 +918,17 @@ def scene_samples(cfg: Config, seed, labels=LABELS):
         images = np.stack([frames[kf - j]["images"] for j in range(h, -1, -1)])  # (1 + h, N, 3, Hi, Wi), oldest first
         world2now = np.linalg.inv(now["ego2world"])
         past2now = np.array([world2now @ frames[kf - j]["ego2world"] for j in range(h, 0, -1)]).reshape(h, 4, 4)
-        sample = dict(
-            images=np.round(images * 255).astype(np.uint8),
-            past2now=past2now.astype(np.float32),
-            intrinsics=now["intrinsics"],
-            cam2ego=now["cam2ego"],
-            scene=seed,
-            keyframe=kf,
-            **{name: label(name, kf) for name in labels},
+        samples.append(
+            dict(
+                images=np.round(images * 255).astype(np.uint8),
+                past2now=past2now.astype(np.float32),
+                intrinsics=now["intrinsics"],
+                cam2ego=now["cam2ego"],
+                scene=seed,
+                keyframe=kf,
+                **{name: label(name, kf) for name in labels},
+            )
         )
-        samples.append(sample)
     return {k: np.stack([sample[k] for sample in samples]) for k in samples[0]}
 
 
@@ -2598,7 +2612,7 @@ def semantic_bev(semantic):
 
 def draw_boxes(ax, boxes, color="k"):
     """Footprints of boxes (M, >=7) (x, y, z, l, w, h, yaw, ...) on a show_bev axis, with a heading tick."""
-    xlim, ylim = ax.get_xlim(), ax.get_ylim()
+    ax.axis(ax.axis())  # freeze the view: boxes half outside the grid do not stretch it
     for x, y, _, length, width, _, yaw in boxes[~np.isnan(boxes[:, 0]), :7]:
         # the outline from the front left corner round to it, then the heading tick from the front's middle to the
         # centre: two lines per box
@@ -2606,7 +2620,6 @@ def draw_boxes(ax, boxes, color="k"):
         pts = rotate_yaw(path, yaw) + [x, y]
         for line in (pts[:5], pts[5:]):
             ax.plot(line[:, 1], line[:, 0], color=color, lw=1)
-    ax.set(xlim=xlim, ylim=ylim)  # boxes half outside the grid do not stretch the view
 
 
 def plot_cameras(images, cfg: Config):
@@ -2634,11 +2647,11 @@ def plot_occupancy(prob, target, cfg: Config, thresholds):
     z0 = cfg.ground_layer + 1  # the first layer above the ground
     forecast = prob > np.reshape(thresholds, (-1, 1, 1, 1))
     rows = [("target", target), ("4D forecast", forecast), ("held still", forecast[:1].repeat(T, 0))]
-    scale = dict(cmap="viridis", vmin=0, vmax=target.shape[1] - z0)
     fig, axes = plt.subplots(3, T, figsize=(3 * T + 1, 9), squeeze=False)
     for row, (name, occ) in zip(axes, rows):
         for k, ax in enumerate(row):
-            shown = show_bev(ax, occ[k, z0:].sum(0), cfg, f"{name}, +{k * cfg.keyframe_dt:.1f} s", **scale)
+            title = f"{name}, +{k * cfg.keyframe_dt:.1f} s"
+            shown = show_bev(ax, occ[k, z0:].sum(0), cfg, title, cmap="viridis", vmin=0, vmax=target.shape[1] - z0)
             ax.label_outer()
     fig.colorbar(shown, ax=axes, shrink=0.6, label="occupied voxels above the ground, per cell")
     return fig
