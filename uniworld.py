@@ -290,8 +290,7 @@ def make_scene(cfg: Config, seed):
     ego_speed = rng.uniform(3.0, 9.0)
     boxes = []  # s, l, length, width, height, yaw to the road, speed along s, r, g, b, class
     trees = []  # s, l, crown radius
-    road_edge = []
-    sidewalk_edge = []
+    edges = []  # (road, sidewalk) edge of each side
 
     def add(s, l, size, color, cls, yaw=0.0, speed=0.0):
         boxes.append((s, l, *size, yaw, speed, *color, cls))
@@ -312,8 +311,7 @@ def make_scene(cfg: Config, seed):
         parking = rng.random() < 0.6
         road = lanes * width + parking * PARKING_WIDTH  # |l| where this side's road ends
         sidewalk = road + rng.uniform(2.0, 4.0)  # and its sidewalk
-        road_edge.append(road)
-        sidewalk_edge.append(sidewalk)
+        edges.append((road, sidewalk))
         s = start
         while s < end:  # a row of buildings behind the sidewalk and some grass
             length = rng.uniform(6, 15)
@@ -348,6 +346,7 @@ def make_scene(cfg: Config, seed):
                     v = v_next
                     if start < s < end:
                         add_car(s, l, v)
+    road_edge, sidewalk_edge = zip(*edges)
     b = np.array(boxes, float)  # (J, 11), the columns of `boxes`
     t = np.array(trees)  # (Q, 3)
     yaw = rng.uniform(-math.pi, math.pi)  # where the street lies in the world
@@ -369,8 +368,8 @@ def make_scene(cfg: Config, seed):
         weave=(rng.uniform(0.2, 0.6), 2 * math.pi / rng.uniform(4.0, 8.0), rng.uniform(0, 2 * math.pi)),
         lanes=int(lanes),
         lane_width=width,
-        road_edge=tuple(road_edge),
-        sidewalk_edge=tuple(sidewalk_edge),
+        road_edge=road_edge,
+        sidewalk_edge=sidewalk_edge,
     )
 
 
