@@ -2708,7 +2708,7 @@ EXPERIMENTS = {  # name -> (arms, label fractions (None: cfg.label_fraction), ta
     "deviations": ((P4, PAPER), None, TASKS, 4),  # what the default's addition to the paper buys
 }
 HEADLINE = (("semantic", "miou"), ("detection", "map"), ("motion", "iou", -1))  # -1: the last horizon, +1.5 s
-MOVING = (("occupancy", "iou_moving", -2), ("occupancy", "iou_moving", -1))  # the band at +1.0 s and +1.5 s
+MOVING = tuple(("occupancy", "iou_moving", k) for k in (-2, -1))  # the band at +1.0 s and +1.5 s
 GRID = (("occupancy", "iou", -1),)  # all voxels at +1.5 s
 SLOPE = (("occupancy", "slope", -1),)  # the motion slope at +1.5 s
 HISTORY = (("detection", "mAVE"),)
@@ -2777,17 +2777,18 @@ def run_seed(name, cfg: Config, device, workers, log_every):
     """One seed of an experiment: its table {(task, fraction, arm): metrics}, the held-out data and the models of
     the last arm, for the demo's figures."""
     arms, fractions, tasks, _ = EXPERIMENTS[name]
-    fractions = fractions or (cfg.label_fraction,)
     start = time.time()
     lab = dataset(cfg, "labelled", ("semantic", "boxes", "motion"), workers)
     ev = dataset(cfg, "eval", LABELS, workers)
     if "semantic" in tasks and "semantic" not in ev:
         print("  no semantic fine-tuning: this nuScenes dataroot has no lidarseg (lidarseg.json), its labels' source")
-        tasks = tuple(t for t in tasks if t != "semantic")
-    keys = {label_config(arm) for arm in arms if ARMS[arm][0]}
+        tasks = [t for t in tasks if t != "semantic"]
     # pre-training data per way of making the labels (LABEL_FREE: every pre-training target); their images show
     # cfg.history_frames past keyframes
-    pools = {key: dataset(dataclasses.replace(cfg, **dict(key)), "pretrain", LABEL_FREE, workers) for key in keys}
+    pools = {
+        key: dataset(dataclasses.replace(cfg, **dict(key)), "pretrain", LABEL_FREE, workers)
+        for key in {label_config(arm) for arm in arms if ARMS[arm][0]}
+    }
     print(f"  rendered cameras, LiDAR and labels in {time.time() - start:.1f}s", flush=True)
     motion = ev["motion"]
     rows = {("motion", None, ORACLE): motion_metrics(moved_vehicles(motion), motion)}
@@ -2810,7 +2811,8 @@ def run_seed(name, cfg: Config, device, workers, log_every):
             rows.update({("occupancy", None, names.get(k, k)): metrics for k, metrics in scores.items()})
             models["occupancy"] = model
     checkpoints = [n * cfg.finetune_steps for n in (CHECKPOINTS if name == "convergence" else (1,))]
-    for arm, fraction, task in itertools.product(arms, fractions, tasks):  # fine-tuning, scored at each checkpoint
+    # fine-tuning, scored at each checkpoint
+    for arm, fraction, task in itertools.product(arms, fractions or (cfg.label_fraction,), tasks):
         c = dataclasses.replace(cfg, **ARMS[arm][1])
         part = subset(lab, fraction)
         scores = []
@@ -2836,13 +2838,13 @@ def write_text(path, text):
     write_atomic(path, lambda p: open(p, "w").write(text))
 
 
-def run_experiment(name, cfg: Config, seeds, out, device, workers):
+def run_experiment(name, cfg: Config, seeds, folder, device, workers):
     """An experiment (or the demo) over `seeds` seeds: prints the tables and the claims, writes results.json and
-    figures."""
+    figures into folder."""
     start = time.time()
     demo = name == "demo"
     steps = cfg.finetune_steps * (1 if name in ("demo", "convergence") else EXPERIMENT_FINETUNE)
-    world = distributed()[1]
+    rank, world = distributed()
     if world > 1:
         print(f"data-parallel over {world} processes: each step's batch is {world} x {cfg.batch_size}, at lr {cfg.lr}")
     runs = []
@@ -2852,13 +2854,11 @@ def run_experiment(name, cfg: Config, seeds, out, device, workers):
         rows, ev, models = run_seed(name, c, device, workers, 25 if demo else 0)  # log every 25 steps in the demo
         runs.append(rows)
     summary = summarize(runs)
-    claims = [c for c in experiment_claims(name, cfg) if all(e[:3] in runs[0] for e in c[:2])]  # semantic?
-    claims = judge(claims, runs, cfg)
+    claims = judge([c for c in experiment_claims(name, cfg) if all(e[:3] in runs[0] for e in c[:2])], runs, cfg)
     print_results(summary, seeds, cfg)
     print_claims(claims)
-    folder = out if demo else os.path.join(out, f"{name}-{cfg.seed}-{cfg.seed + seeds - 1}")
-    if distributed()[0]:  # rank 0 alone writes
-        return None
+    if rank:  # rank 0 alone writes
+        return
     if demo:
         demo_figures(cfg, runs[0], ev, models, folder, device)
     else:
@@ -2890,8 +2890,8 @@ def summarize(runs):
 def records(table):
     """{(task, fraction, arm): metrics} -> a list of dicts, for JSON, without the loss histories."""
     return [
-        dict(task=task, fraction=fraction, arm=arm, **{k: v for k, v in metrics.items() if k != "loss"})
-        for (task, fraction, arm), metrics in table.items()
+        dict(zip(("task", "fraction", "arm"), key), **{k: v for k, v in metrics.items() if k != "loss"})
+        for key, metrics in table.items()
     ]
 
 
@@ -2925,11 +2925,12 @@ def claim_text(a, b, cfg: Config):
     task, fraction_a, arm_a, metric, k = a
     fraction_b, arm_b = b[1:3]
     what = f"{task} {METRIC_NAMES.get(metric, metric)}"
-    if k is not None and metric in PER_HORIZON.get(task, ()):
-        horizon = k % (1 + cfg.future_frames)
-        what += f" at +{horizon * cfg.keyframe_dt:.1f} s" if horizon else " now"
-    elif k is not None:  # a score over the fine-tuning checkpoints (convergence)
-        what += f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps"
+    if k is not None:
+        if metric in PER_HORIZON.get(task, ()):
+            horizon = k % (1 + cfg.future_frames)
+            what += f" at +{horizon * cfg.keyframe_dt:.1f} s" if horizon else " now"
+        else:  # a score over the fine-tuning checkpoints (convergence)
+            what += f" after {CHECKPOINTS[k] * cfg.finetune_steps} steps"
     if fraction_a != fraction_b:
         return f"{arm_a} with {percent(fraction_a)} of the labels vs {arm_b} with {percent(fraction_b)}, {what}"
     labels = "" if fraction_a is None else f", {labels_text(fraction_a)}"
@@ -2943,15 +2944,17 @@ def judge(claims, runs, cfg: Config):
     for a, b, paper in claims:
         metric, k = a[3:]
         values = np.array([[rows[e[:3]][metric] for rows in runs] for e in (a, b)], float)  # (2, seeds, ...)
-        values = values if k is None else values[..., k]  # (2, seeds)
+        if k is not None:
+            values = values[..., k]  # (2, seeds)
         values = values[:, np.isfinite(values).all(0)]  # the seeds that score both (a slope is nan without cars)
         d = (values[0] - values[1]) * (-1 if metric in TP_ERRORS else 1)  # > 0 where a is better (errors: lower)
         diff = float(d.mean())
-        se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else None
-        if se is None:
-            verdict = "ahead" if diff > 0 else "behind" if diff < 0 else "level"
-        else:
+        if len(d) > 1:
+            se = float(d.std(ddof=1) / math.sqrt(len(d)))
             verdict = "holds" if diff > 2 * se else "fails" if diff < -2 * se else "tie"
+        else:
+            se = None
+            verdict = "ahead" if diff > 0 else "behind" if diff < 0 else "level"
         mean_a, mean_b = values.mean(1).tolist()
         out.append(
             dict(
@@ -3009,8 +3012,7 @@ def value_text(mean, std, seeds):
 def print_table(header, rows, seeds):
     """The header over the columns of cells, then per row (what, entry, cells): what, the entry's name, the cells."""
     width = max(14 if seeds > 1 else 8, *(len(h) + 2 for h in header))
-    print(f"  {'':<68}" + "".join(f"{h:>{width}}" for h in header))
-    for what, entry, cells in rows:
+    for what, entry, cells in [("", "", header), *rows]:  # the header first, over the cells' columns
         print(f"  {what:<32}{entry:<36}" + "".join(f"{c:>{width}}" for c in cells))
 
 
@@ -3025,11 +3027,12 @@ def print_rows(summary, metrics, header, seeds):
                 # a single number is skipped: the references' VPQ next to the convergence curves
                 if t != task or metric not in values or not isinstance(values[metric][0], list):
                     continue
-                what = f"{task} {METRIC_NAMES.get(metric, metric)} {labels_text(fraction)}"
                 cells = [value_text(m, s, seeds) for m, s in zip(*values[metric])]
-                if arm in (STATIC, ORACLE) and metric != "slope" and header[0] == "now":  # now, both are the target
+                if arm in (STATIC, ORACLE) and metric != "slope":  # now, both are the target (they have no curves)
                     cells[0] = "= target"
-                rows.append((what, row_name(task, arm), cells))
+                rows.append(
+                    (f"{task} {METRIC_NAMES.get(metric, metric)} {labels_text(fraction)}", row_name(task, arm), cells)
+                )
     print_table(header, rows, seeds)
 
 
@@ -3037,13 +3040,14 @@ def print_results(summary, seeds, cfg: Config):
     """The held-out means (± std over the seeds) in two tables: the metrics per horizon, then the single numbers
     (per fine-tuning checkpoint, for convergence)."""
     horizons = ["now"] + [f"+{k * cfg.keyframe_dt:.1f} s" for k in range(1, 1 + cfg.future_frames)]
-    spread = " ± std" if seeds > 1 else ""
-    print(f"\nOn the held-out scenes, {seeds} seed(s), mean{spread}; per horizon:")
+    print(f"\nOn the held-out scenes, {seeds} seed(s), mean{' ± std' if seeds > 1 else ''}; per horizon:")
     print_rows(summary, PER_HORIZON, horizons, seeds)
     band = summary.get(("occupancy", None, FULL))
     if band:
-        share = band["iou_moving"][0][-1]
-        print(f"  (all occupied scores {share:.3f} in the band at {horizons[-1]}: its IoU there is the share of the")
+        print(
+            f"  (all occupied scores {band['iou_moving'][0][-1]:.3f} in the band at {horizons[-1]}: its IoU there"
+            " is the share of the"
+        )
         print("  band's voxels that are occupied, high because the fused LiDAR smears every moving car along its path)")
     steps = [v["steps"][0] for v in summary.values() if "steps" in v]
     if steps:
@@ -3084,13 +3088,12 @@ def load_runs(folders):
     default = Config()
     for path in sorted(p for folder in folders for p in glob.glob(os.path.join(folder, "*", "results.json"))):
         res = json.load(open(path))
-        config = res["config"]
-        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()})
+        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in res["config"].items()})
         runs = [{(r["task"], r["fraction"], r["arm"]): r for r in rows} for rows in res["runs"]]
         changed = [k for k in FIELDS if k != "seed" and getattr(cfg, k) != getattr(default, k)]
-        settings = " ".join(f"{k}={json.dumps(config[k], separators=(',', ':'))}" for k in changed)
-        out = os.path.dirname(os.path.dirname(path))
-        command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']} --out {out}"
+        settings = " ".join(f"{k}={json.dumps(getattr(cfg, k), separators=(',', ':'))}" for k in changed)
+        command = f"--experiment {res['experiment']} --seed {cfg.seed} --seeds {res['seeds']}"
+        command += f" --out {os.path.dirname(os.path.dirname(path))}"
         command += f" --set {settings}" * bool(changed)
         found.setdefault(res["experiment"], []).append((command, cfg, runs))
     return found
@@ -3108,7 +3111,7 @@ def pooled_claims(folders):
     for name, sets in load_runs(folders).items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
-        judged = judge(claims, [r for _, _, runs in sets for r in runs], cfg)
+        judged = judge(claims, [r for _, _, runs in sets for r in runs], cfg)  # every set's seeds together
         out[name] = [(a, b, c) for (a, b, _), c in zip(claims, judged)]
     return out
 
@@ -3123,19 +3126,19 @@ def results_table(folders):
         claims = experiment_claims(name, cfg)
         by_set = {command: judge(claims, runs, cfg) for command, _, runs in sets}
         sections += ["", f"## `{name}`", ""] + [f"- set {i}: `python uniworld.py {s}`" for i, s in enumerate(by_set, 1)]
-        header = ["claim", "the paper"] + [f"set {i}" for i in range(1, len(by_set) + 1)] + ["pooled"]
+        header = ["claim", "the paper"] + [f"set {i}" for i, _ in enumerate(by_set, 1)] + ["pooled"]
         sections += ["", markdown_row(header), markdown_row(["---"] * len(header))]
         paper = None
         for judged in zip(*by_set.values(), pooled[name]):  # a claim, judged at each set's seeds and pooled
             c = judged[-1]
             shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
-            paper = c["paper"]
             sections.append(markdown_row([c["claim"], shown] + [verdict_text(j) for j in judged]))
-    command = f"python uniworld.py --table {' '.join(folders)} --write FILE"
+            paper = c["paper"]
     lines = [
         "# Results",
         "",
-        f"Written by `{command}` from the results.json files of those folders, made by the",
+        f"Written by `python uniworld.py --table {' '.join(folders)} --write FILE` from the results.json files of"
+        " those folders, made by the",
         "commands listed with each experiment. On held-out scenes; each claim is decided on the per-seed paired",
         "differences of its two entries: holds above 2 standard errors, fails below -2, a tie between.",
         "",
@@ -3144,10 +3147,12 @@ def results_table(folders):
         markdown_row(["claim", "the paper", "the toy: a vs b", "paired difference ± s.e."]),
         markdown_row(["---"] * 4),
     ]
-    for name, text in HEADLINES:
-        for c in pooled.get(name, []):
-            if c["claim"] == text:
-                lines.append(markdown_row([text, c["paper"] or "—", f"{c['a']:.3f} vs {c['b']:.3f}", verdict_text(c)]))
+    lines += [
+        markdown_row([text, c["paper"] or "—", f"{c['a']:.3f} vs {c['b']:.3f}", verdict_text(c)])
+        for name, text in HEADLINES
+        for c in pooled.get(name, [])
+        if c["claim"] == text
+    ]
     return "\n".join(lines + sections) + "\n"
 
 
@@ -3189,14 +3194,13 @@ def plot_experiment(name, summary, seeds, cfg: Config):
             if steps:
                 ax.errorbar(steps, mean, std, marker="o", capsize=3, label=names[i], **style)
             else:
-                hatch = {"-": None, ":": "//", "--": ".."}[style["ls"]]
                 ax.bar(
                     i,
                     np.ravel(mean)[-1],
                     yerr=np.ravel(std)[-1],
                     capsize=3,
                     color=style["color"],
-                    hatch=hatch,
+                    hatch={"-": None, ":": "//", "--": ".."}[style["ls"]],
                     edgecolor="k",
                     lw=0.5,
                 )
@@ -3246,7 +3250,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
     add = parser.add_argument
     add("--demo", action="store_true", help="pre-train, fine-tune, evaluate; write results.json and figures")
-    add("--experiment", choices=[e for e in EXPERIMENTS if e != "demo"], help="one of the paper's experiments")
+    add("--experiment", choices=list(EXPERIMENTS)[1:], help="one of the paper's experiments")
     add("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
     add("--bench", action="store_true", help="time rendering and the training step, against the machine's limit")
     add("--table", nargs="+", metavar="DIR", help="print the results document from DIR/*/results.json, pooled")
@@ -3272,17 +3276,22 @@ def main(argv=None):
             cfg = dataclasses.replace(cfg, **{name: type(getattr(cfg, name))(json.loads(text))})
         except (ValueError, TypeError) as e:
             parser.error(f"--set {item}: {e}")
-    if (args.seeds is not None and args.seeds < 1) or args.workers < 0:
+    if args.seeds is not None and args.seeds < 1 or args.workers < 0:
         parser.error("--seeds must be >= 1 and --workers >= 0")
     kind = args.device.split(":")[0]
     cuda = torch.cuda.is_available()
-    if kind not in ("cpu", "cuda") or kind == "cuda" and not cuda:
-        here = "a" if cuda else "no"
-        parser.error(f"--device {args.device}: uniworld runs on cpu or cuda ({here} CUDA device here); use cpu or cuda")
+    if kind != "cpu" and not (kind == "cuda" and cuda):
+        parser.error(
+            f"--device {args.device}: uniworld runs on cpu or cuda ({'a' if cuda else 'no'} CUDA device here); use cpu"
+            " or cuda"
+        )
     if args.demo or args.experiment:
         name = "demo" if args.demo else args.experiment
-        folder = args.out or ("runs/demo" if args.demo else "runs")
         seeds = args.seeds or (1 if args.quick else EXPERIMENTS[name][3])
+        if args.demo:
+            folder = args.out or "runs/demo"
+        else:  # OUT/NAME-SEED-LASTSEED
+            folder = os.path.join(args.out or "runs", f"{name}-{cfg.seed}-{cfg.seed + seeds - 1}")
         run_experiment(name, cfg, seeds, folder, args.device, args.workers)
     elif args.make_data:
         make_data_tiny(args.make_data, cfg)
