@@ -60,6 +60,7 @@ import time
 import timeit
 from dataclasses import dataclass
 
+import matplotlib.pyplot as plt
 import numpy as np
 
 # Intel MKL (torch's CPU BLAS) picks code paths by memory alignment unless told not to, so the same seed could give
@@ -2623,8 +2624,6 @@ def draw_boxes(ax, boxes, color="k"):
 
 def plot_cameras(images, cfg: Config):
     """The six images (N, 3, Hi, Wi) in the nuScenes layout: front row, back row."""
-    import matplotlib.pyplot as plt
-
     names = camera_rig(cfg)[2]
     fig, axes = plt.subplots(2, 3, figsize=(12, 4.2))
     for ax, name in zip(axes.flat, ("front_left", "front", "front_right", "back_right", "back", "back_left")):
@@ -2640,8 +2639,6 @@ def plot_occupancy(prob, target, cfg: Config, thresholds):
     still (its "now", with its "now" threshold, copied forward); columns:
     horizons. Each panel is the BEV of voxels above the ground layer, coloured
     by how many of them are occupied in each cell."""
-    import matplotlib.pyplot as plt
-
     T = target.shape[0]
     z0 = cfg.ground_layer + 1  # the first layer above the ground
     forecast = prob > np.reshape(thresholds, (-1, 1, 1, 1))
@@ -2658,8 +2655,6 @@ def plot_occupancy(prob, target, cfg: Config, thresholds):
 
 def plot_losses(histories):
     """Loss curves, one panel per {panel: {run label: history}}."""
-    import matplotlib.pyplot as plt
-
     fig, axes = plt.subplots(1, len(histories), figsize=(5.2 * len(histories), 3.4), squeeze=False)
     for ax, (name, runs) in zip(axes[0], histories.items()):
         for label, h in runs.items():
@@ -2674,8 +2669,6 @@ def plot_detections(semantic, boxes, detections, cfg: Config):
     """The semantic target with the true boxes, and over them the detector's
     best-scoring boxes, as many as there are true ones (after a short
     fine-tuning few scores clear a fixed threshold)."""
-    import matplotlib.pyplot as plt
-
     n = int((~np.isnan(boxes[:, 0])).sum())
     best = detections[np.argsort(-detections[:, 9])[:n]]
     lowest = f", scores >= {best[-1, 9]:.2f}" if n else ""
@@ -2692,8 +2685,6 @@ def plot_detections(semantic, boxes, detections, cfg: Config):
 
 def save_figure(fig, folder, name):
     """Write fig to folder/name, at 100 dpi, and close it."""
-    import matplotlib.pyplot as plt
-
     write_atomic(os.path.join(folder, name), lambda p: fig.savefig(p, dpi=100))
     plt.close(fig)
 
@@ -3221,8 +3212,6 @@ def plot_experiment(name, summary, seeds, cfg: Config):
     """One panel per headline metric and one of the moving-band IoU of pre-training, each at the last horizon
     where it has several: a bar per arm (and label fraction), in the arm's colour; a model's own present held
     still hatched //, a reference hatched .."""
-    import matplotlib.pyplot as plt
-
     panels = [p for p in HEADLINE if any(k[0] == p[0] and k[1] for k in summary)]  # the tasks fine-tuned
     if any(k[0] == "occupancy" and k[2] not in BASELINES for k in summary):  # and the pre-trained models' band
         panels.append(("occupancy", "iou_moving"))
