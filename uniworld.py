@@ -1097,9 +1097,9 @@ def pose_matrix(row):
 
 
 @functools.cache
-def nuscenes_table(root, version, name):
-    """The rows of the table <root>/<version>/<name>.json, by token; read once per process."""
-    path = os.path.join(root, version, f"{name}.json")
+def nuscenes_table(folder, name):
+    """The rows of the table <folder>/<name>.json (folder: <dataroot>/<version>), by token; read once per process."""
+    path = os.path.join(folder, f"{name}.json")
     try:
         with open(path) as f:
             return {row["token"]: row for row in json.load(f)}
@@ -1132,16 +1132,16 @@ def nuscenes_split(cfg: Config, pool):
         )
     return sorted(
         s["name"]
-        for s in nuscenes_table(cfg.nuscenes, cfg.version, "scene").values()
+        for s in nuscenes_table(folder, "scene").values()
         if (s["name"][-4:] in val.split()) == (pool == "eval")
     )
 
 
 @functools.cache
-def nuscenes_keyframes(root, version):
+def nuscenes_keyframes(folder):
     """The keyframe sample_data rows by (sample token, channel): the devkit's sample['data']. The channel is read
     off the file name, samples/CHANNEL/..., as nuScenes lays its files out."""
-    rows = nuscenes_table(root, version, "sample_data").values()
+    rows = nuscenes_table(folder, "sample_data").values()
     return {(r["sample_token"], r["filename"].split("/")[1]): r for r in rows if r["is_key_frame"]}
 
 
@@ -1160,12 +1160,12 @@ def box_velocity(table, ann):
 
 
 @functools.cache
-def nuscenes_vehicles(root, version):
+def nuscenes_vehicles(folder):
     """The NUSCENES_VEHICLES of every sample in the global frame, in the table's order, as ego_boxes takes world
     boxes: {sample token: (instance tokens (M,), centres (M, 3), sizes (M, 3) as (length, width, height), yaws
     (M,), velocities (M, 2))}. nuScenes gives sizes as (w, l, h); the velocity is box_velocity's, and 0 where
     that is NaN (as mmdetection3d sets it)."""
-    table = functools.partial(nuscenes_table, root, version)
+    table = functools.partial(nuscenes_table, folder)
     out = {s: ([], []) for s in table("sample")}
     for ann in table("sample_annotation").values():
         category = table("category")[table("instance")[ann["instance_token"]]["category_token"]]["name"]
@@ -1200,8 +1200,9 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
       * semantic: the nuScenes-lidarseg labels of the fused keyframes (sweeps have none), mapped by
         LIDARSEG_CLASSES: a voxel takes the largest class id among its points (vehicle over the static classes
         over the ground), so it labels surfaces only, where the toy's geometry labels solids whole."""
-    table = functools.partial(nuscenes_table, cfg.nuscenes, cfg.version)
-    keyframe = nuscenes_keyframes(cfg.nuscenes, cfg.version)
+    folder = os.path.join(cfg.nuscenes, cfg.version)
+    table = functools.partial(nuscenes_table, folder)
+    keyframe = nuscenes_keyframes(folder)
     token = next(s["first_sample_token"] for s in table("scene").values() if s["name"] == name)
     samples = []  # the scene's sample tokens in time order
     while token:
@@ -1266,7 +1267,7 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
     def holding(points, k, moving=False):
         """The motion id (...) int16 of the vehicle of keyframe k (a moving one if `moving`) that holds each world
         point of points (..., 3); 0 where none does."""
-        tokens, centres, sizes, yaws, velocities = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[k]]
+        tokens, centres, sizes, yaws, velocities = nuscenes_vehicles(folder)[samples[k]]
         keep = (np.hypot(*velocities.T) > MOVING_SPEED) | (not moving)
         j = boxes_holding(centres, sizes / 2, yaws, points, keep)
         return np.array([0] + [ids.setdefault(t, len(ids) + 1) for t in tokens], np.int16)[j]
@@ -1299,7 +1300,7 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
         if name == "motion":
             return np.stack([holding(centres[cfg.ground_layer + 1], k) for k in frames])
         if name == "boxes":
-            _, *world = nuscenes_vehicles(cfg.nuscenes, cfg.version)[samples[i]]
+            _, *world = nuscenes_vehicles(folder)[samples[i]]
             return pad_boxes(ego_boxes(ego2world[i], *world, True, cfg))
         raise ValueError(f"no label {name!r}: choose from {LABELS + ('lidar_depth',)}")
 
@@ -1351,11 +1352,12 @@ def dataset(cfg: Config, pool, labels=LABELS, workers=0):
     if cfg.move_cars:
         raise ValueError("move_cars moves the toy's cars by their known velocities; the nuScenes reader cannot")
     names = nuscenes_split(cfg, pool)
-    if not os.path.exists(os.path.join(cfg.nuscenes, cfg.version, "lidarseg.json")):
+    folder = os.path.join(cfg.nuscenes, cfg.version)
+    if not os.path.exists(os.path.join(folder, "lidarseg.json")):
         labels = tuple(k for k in labels if k != "semantic")
-    nuscenes_keyframes(cfg.nuscenes, cfg.version)  # the largest table, read once, before worker processes fork
+    nuscenes_keyframes(folder)  # the largest table, read once, before worker processes fork
     data = build_dataset(cfg, names, labels, workers, cached_samples)
-    scenes = nuscenes_table(cfg.nuscenes, cfg.version, "scene").values()
+    scenes = nuscenes_table(folder, "scene").values()
     dropped = sum(s["nbr_samples"] for s in scenes if s["name"] in names) - len(data.get("keyframe", ()))
     edges = (
         f"{cfg.history_frames} past and {cfg.future_frames} future keyframes, and {cfg.fused_keyframes // 2} to fuse"

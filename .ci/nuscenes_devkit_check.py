@@ -24,11 +24,12 @@ from pyquaternion import Quaternion
 root, project_python = sys.argv[1], sys.argv[2]
 VERSION = "v1.0-toy"
 READER = f"""
-import dataclasses, json, sys
+import dataclasses, json, os, sys
+import numpy as np
 import uniworld as uw
 cfg = dataclasses.replace(uw.Config(), nuscenes={root!r}, version={VERSION!r})
 out = {{}}
-for scene in uw.nuscenes_table(cfg.nuscenes, cfg.version, "scene").values():
+for scene in uw.nuscenes_table(os.path.join(cfg.nuscenes, cfg.version), "scene").values():
     data = uw.nuscenes_samples(cfg, scene["name"], ("boxes",))
     for keyframe, boxes in zip(data["keyframe"], data["boxes"]):
         out[f"{{scene['name']}} {{keyframe}}"] = boxes[~np.isnan(boxes[:, 0])].tolist()
