@@ -69,6 +69,7 @@ os.environ.setdefault("MKL_CBWR", "COMPATIBLE")
 import torch  # noqa: E402
 import torch.nn as nn
 import torch.nn.functional as F
+from PIL import Image
 from torch.utils.flop_counter import FlopCounterMode
 
 # Semantic classes. Ids are stable: they index every label volume and table.
@@ -984,6 +985,11 @@ def write_atomic(path, write):
 
 # data_tiny/: a few sequences saved with every array (its README.md lists them),
 # for the notebooks and tests. The suite regenerates it and compares.
+def write_text(path, text):
+    """Write text to the file at path, whole or not at all."""
+    write_atomic(path, lambda p: open(p, "w").write(text))
+
+
 TINY_SEEDS = (7, 8)
 FIELDS = tuple(Config.__annotations__)
 DATA_FIELDS = FIELDS[: FIELDS.index("depth_bins")]  # the fields the data depend on: grid, time, sensors (and world)
@@ -1231,8 +1237,6 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
     @functools.cache
     def image(sample, channel):
         """A sample's camera frame, its JPEG (3, Hi, Wi) uint8 resized to image_size."""
-        from PIL import Image
-
         with Image.open(file(keyframe[sample, channel])) as im:
             im.draft("RGB", (wid, hgt))  # a JPEG decodes at 1/2, 1/4 or 1/8 scale where that still covers the size
             return np.asarray(im.convert("RGB").resize((wid, hgt), Image.BILINEAR)).transpose(2, 0, 1)
@@ -1400,8 +1404,6 @@ def export_nuscenes(cfg: Config, root):
     splits.json with the pools. A scene runs from history_frames (or the fusion's half window) keyframes before
     keyframe 0 to the fusion's half window after the last future one, so that the reader yields exactly the
     toy's keyframes 0 .. keyframes_per_scene - 1."""
-    from PIL import Image
-
     tables = {name: [] for name in NUSCENES_TABLES}
 
     def add(table, token, **fields):
@@ -1448,17 +1450,12 @@ def export_nuscenes(cfg: Config, root):
         for seed in scene_seeds(cfg, pool):
             export_scene(cfg, seed, add, path, pose_matrix(lidar))
     for name, rows in {**tables, "splits": splits}.items():  # the rows' arrays as lists
-        write_atomic(
-            path(f"{TOY_VERSION}/{name}.json"),
-            lambda p, v=rows: open(p, "w").write(json.dumps(v, default=np.ndarray.tolist)),
-        )
+        write_text(path(f"{TOY_VERSION}/{name}.json"), json.dumps(rows, default=np.ndarray.tolist))
 
 
 def export_scene(cfg: Config, seed, add, path, lidar2ego):
     """The rows and files of the toy scene `seed` (see export_nuscenes): add(table, token, **fields) appends a row
     to a table and returns it; path(filename) is the export's file, its folder made."""
-    from PIL import Image
-
     scene = make_scene(cfg, seed)
     name = f"scene-{seed}"
     per = cfg.sweeps_between + 1
@@ -2867,11 +2864,6 @@ def score_at(checkpoints, scores, data, device, fit_on, step, model):
     if step in checkpoints:
         scores.append(evaluate(model, data, device, fit_on))
         model.train()  # evaluate left it in eval mode
-
-
-def write_text(path, text):
-    """Write text to the file at path, whole or not at all."""
-    write_atomic(path, lambda p: open(p, "w").write(text))
 
 
 def run_experiment(name, cfg: Config, seeds, folder, device, workers):
