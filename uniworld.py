@@ -208,6 +208,11 @@ class Config:
         """Channels of the BEV encoder's output, C' * D: the decoder reads them as C' channels at D heights."""
         return self.decoder_channels * self.grid_shape[0]
 
+    @property
+    def tables(self):
+        """The folder of the nuScenes JSON tables, <dataroot>/<version>."""
+        return os.path.join(self.nuscenes, self.version)
+
 
 # ---- 2. Toy world -----------------------------------------------------------
 # A straight street, laid out in road coordinates (s along the road, l to its
@@ -1121,7 +1126,7 @@ def nuscenes_split(cfg: Config, pool):
     """The scene names of a pool ('pretrain', 'labelled', 'eval'): from <version>/splits.json where it exists (the
     export writes the toy's pools there), else the official split: 'eval' is the val scenes, 'pretrain' and
     'labelled' are both the train scenes (of v1.0-mini or v1.0-trainval)."""
-    folder = os.path.join(cfg.nuscenes, cfg.version)
+    folder = cfg.tables
     if not os.path.isdir(folder):
         raise FileNotFoundError(
             f"{folder}: no such folder; --nuscenes names the dataroot (it holds samples/, sweeps/ and {cfg.version}/), "
@@ -1206,7 +1211,7 @@ def nuscenes_samples(cfg: Config, name, labels=LABELS):
       * semantic: the nuScenes-lidarseg labels of the fused keyframes (sweeps have none), mapped by
         LIDARSEG_CLASSES: a voxel takes the largest class id among its points (vehicle over the static classes
         over the ground), so it labels surfaces only, where the toy's geometry labels solids whole."""
-    folder = os.path.join(cfg.nuscenes, cfg.version)
+    folder = cfg.tables
     table = functools.partial(nuscenes_table, folder)
     keyframe = nuscenes_keyframes(folder)
     token = next(s["first_sample_token"] for s in table("scene").values() if s["name"] == name)
@@ -1333,7 +1338,7 @@ def cached_samples(cfg: Config, name, labels, cache=None):
     an npz per scene, named by a hash of what changes it: the dataroot and version, the time their sample_data
     table was written, the scene, the labels and the Config fields of the data. After changing the reader,
     delete the folder."""
-    tables = os.path.abspath(os.path.join(cfg.nuscenes, cfg.version, "sample_data.json"))
+    tables = os.path.abspath(os.path.join(cfg.tables, "sample_data.json"))
     fields = [getattr(cfg, k) for k in DATA_FIELDS + ("depth_bins",)]  # depth_bins: lidar_depth's
     key = [tables, os.path.getmtime(tables), name, sorted(labels), fields]
     path = os.path.join(cache or NUSCENES_CACHE, hashlib.sha1(json.dumps(key).encode()).hexdigest() + ".npz")
@@ -1356,7 +1361,7 @@ def dataset(cfg: Config, pool, labels=LABELS, workers=0):
     if cfg.move_cars:
         raise ValueError("move_cars moves the toy's cars by their known velocities; the nuScenes reader cannot")
     names = nuscenes_split(cfg, pool)
-    folder = os.path.join(cfg.nuscenes, cfg.version)
+    folder = cfg.tables
     if not os.path.exists(os.path.join(folder, "lidarseg.json")):
         labels = tuple(k for k in labels if k != "semantic")
     nuscenes_keyframes(folder)  # the largest table, read once, before worker processes fork
