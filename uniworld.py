@@ -823,9 +823,14 @@ def vehicle_boxes(scene: Scene, kf, cfg: Config):
     (M, 9) as (x, y, z, length, width, height, yaw, vx, vy). Velocity is the
     world velocity (parked cars: 0) expressed in ego axes."""
     t = kf * cfg.keyframe_dt
-    vehicles = scene.box_class == VEHICLE
     return ego_boxes(
-        ego_pose(scene, t), boxes_at(scene, t), 2 * scene.box_half, scene.box_yaw, scene.box_velocity, vehicles, cfg
+        ego_pose(scene, t),
+        boxes_at(scene, t),
+        2 * scene.box_half,
+        scene.box_yaw,
+        scene.box_velocity,
+        scene.box_class == VEHICLE,
+        cfg,
     )
 
 
@@ -1699,9 +1704,10 @@ def upsample_cat(x, skip):
 
 def conv_bn(c_in, c_out, stride=1, dilation=1, dims=2, kernel=3):
     """A convolution padded to keep the size (at stride 1), batch norm, ReLU."""
-    padding = dilation * (kernel // 2)
     return nn.Sequential(
-        (nn.Conv2d if dims == 2 else nn.Conv3d)(c_in, c_out, kernel, stride, padding, dilation, bias=False),
+        (nn.Conv2d if dims == 2 else nn.Conv3d)(
+            c_in, c_out, kernel, stride, dilation * (kernel // 2), dilation, bias=False
+        ),
         (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(c_out),
         nn.ReLU(inplace=True),
     )
