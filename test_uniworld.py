@@ -1541,6 +1541,12 @@ def test_the_table_pools_the_seeds_of_every_folder(tmp_path):
     assert open(tmp_path / "r.md").read() == uw.results_table([str(tmp_path / "a"), str(tmp_path / "b")])
 
 
+def test_every_headline_names_a_claim_of_its_experiment():
+    for name, text in uw.HEADLINES:  # a headline whose text matches no claim would silently leave the table
+        texts = [uw.claim_text(a, b, CFG) for a, b, _ in uw.experiment_claims(name, CFG)]
+        assert text in texts, (name, text)
+
+
 def test_the_results_document_and_the_readme_headline_are_the_command_s_output(monkeypatch):
     monkeypatch.chdir(HERE)  # the committed results, named as the command names them
     command = "python uniworld.py --table results --write notebooks/results.md"

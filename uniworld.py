@@ -3111,7 +3111,7 @@ HEADLINES = (  # the README's table: (experiment, claim), judged over the seeds 
     ("3d-vs-4d", "4D pre-training vs blind, detection mAP, 25% labels"),
     ("label-efficiency", "4D pre-training with 50% of the labels vs scratch with 100%, detection mAP"),
     ("depth", "depth, then 4D vs depth, detection mAP, 25% labels"),
-    ("convergence", "4D pre-training vs scratch, detection NDS after 40 steps"),
+    ("convergence", "4D pre-training vs scratch, detection NDS after 40 steps, 25% labels"),
     ("3d-vs-4d", "the 4D forecast vs its own present held still, occupancy moving-object IoU at +1.5 s"),
     ("3d-vs-4d", "the 4D forecast vs its own present held still, occupancy motion slope at +1.5 s"),
     ("3d-vs-4d", "4D pre-training vs 3D pre-training, motion IoU at +1.5 s, 25% labels"),
