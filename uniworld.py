@@ -3143,11 +3143,11 @@ def markdown_row(cells):
     return f"| {' | '.join(cells)} |"
 
 
-def pooled_claims(folders):
+def pooled_claims(found):
     """{experiment: [(a, b, claim)]}: each claim's entries a and b (task, label fraction, arm, metric, index) and
-    the claim judged over the seeds of every results file of FOLDER/*/results.json together (load_runs)."""
+    the claim judged over the seeds of every results file of the experiment together; found: load_runs'."""
     out = {}
-    for name, sets in load_runs(folders).items():
+    for name, sets in found.items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
         judged = judge(claims, [r for _, _, runs in sets for r in runs], cfg)  # every set's seeds together
@@ -3158,9 +3158,10 @@ def pooled_claims(folders):
 def results_table(folders):
     """The results document, markdown, from FOLDER/*/results.json of every folder: the headline claims judged over
     the seeds of every file together, then each experiment's claims judged at each file's seeds and pooled."""
-    pooled = {name: [c for *_, c in judged] for name, judged in pooled_claims(folders).items()}
+    found = load_runs(folders)
+    pooled = {name: [c for *_, c in judged] for name, judged in pooled_claims(found).items()}
     sections = []  # the lines of each experiment's section
-    for name, sets in load_runs(folders).items():
+    for name, sets in found.items():
         cfg = sets[0][1]
         claims = experiment_claims(name, cfg)
         by_set = {command: judge(claims, runs, cfg) for command, _, runs in sets}
