@@ -2481,17 +2481,19 @@ def motion_pairs(occupancy, data, cfg: Config):
     for s, boxes in enumerate(data["boxes"]):
         for box in moving_boxes(boxes):
             speed = math.hypot(box[7], box[8])
+            if not stays_in_grid(box, 0.0, speed * smear, cfg):
+                continue
             rel = cells - box[:2]  # (H, W, 2)
             along = rel @ box[7:9] / speed  # (H, W): m along the car's velocity
             lane = abs(rel @ [-box[8], box[7]] / speed) <= box[4] / 2 + grow  # (H, W): m across it, in its width
             for k in range(1, T):
                 t = k * cfg.keyframe_dt
-                if not (stays_in_grid(box, 0.0, speed * smear, cfg) and stays_in_grid(box, t, speed * smear, cfg)):
+                if not stays_in_grid(box, t, speed * smear, cfg):
                     continue
                 window = lane & (abs(along) <= box[3] / 2 + grow + FOLLOW_SPEED * (t + smear))  # (H, W)
                 now = mass[s, 0] * window
                 then = mass[s, k] * window
-                if now.sum() > 0 and then.sum() > 0:
+                if now.sum() and then.sum():  # mass in the window at both times (it is never negative)
                     start = (now * along).sum() / now.sum()
                     end = (then * along).sum() / then.sum()
                     pairs[k].append((speed * t, end - start))
