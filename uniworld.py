@@ -2141,7 +2141,7 @@ def finetune(cfg: Config, data, task="semantic", init=None, device="cpu", steps=
             return detection_loss(out, data["boxes"][idx], cfg)
         return motion_loss(out, data["motion"][idx])
 
-    name = f"finetune {task} ({'scratch' if init is None else 'pre-trained'})"
+    name = f"finetune {task} ({'pre-trained' if init is not None else 'blind' if cfg.blind else 'scratch'})"
     steps = cfg.finetune_steps if steps is None else steps
     return model, train(model, loss_fn, data, steps, cfg, device, name, log_every, after_step)
 
