@@ -975,7 +975,7 @@ def build_dataset(cfg: Config, seeds, labels=LABELS, workers=0, make=scene_sampl
 def subset(data, fraction):
     """The samples of the first ceil(fraction * scenes) scenes: a label
     fraction is taken by scene, never by frame."""
-    scenes = list(dict.fromkeys(data["scene"].tolist()))
+    scenes = list(dict.fromkeys(data["scene"]))
     keep = np.isin(data["scene"], scenes[: max(1, math.ceil(fraction * len(scenes) - 1e-9))])
     return {k: v[keep] for k, v in data.items()}
 
@@ -2760,16 +2760,15 @@ SLOPE = (("occupancy", "slope", -1),)  # the motion slope at +1.5 s
 HISTORY = (("detection", "mAVE"),)
 MOTION = (("motion", "iou", -1), ("motion", "vpq"))
 CURVE = tuple((task, metric, k) for task, metric in HEADLINE[:2] + (("detection", "nds"),) for k in (0, -1))
-# the paper's numbers for the claims; a dict gives one per task
+# the paper's numbers for the claims, by task; a string is detection's, the task of most of the paper's tables
 HELPS = dict(
     semantic="Occ3D mIoU 42.78 -> 45.92, BEVStereo + UniWorld-3D (Table 4)",
     detection="BEVFormer mAP 0.416 -> 0.432, NDS 0.517 -> 0.530, + UniWorld-4D (Table 2)",
     motion="BEVerse IoU 38.7 -> 40.5, VPQ 33.3 -> 35.0, + UniWorld-4D (Table 1)",
 )
-MOTION_4D = "BEVerse IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, UniWorld-3D -> 4D (Table 1)"
+MOTION_4D = dict(motion="BEVerse IoU 39.4 -> 40.5, VPQ 34.1 -> 35.0, UniWorld-3D -> 4D (Table 1)")
 LABELS_75 = "UniWorld-3D with 75% of the labels matches BEVFormer with all of them (Fig. 4)"
 DD3D = "DETR3D: DD3D depth pre-training 0.412 mAP, DD3D + UniWorld-3D 0.431 (Table 3)"
-FIRST_EPOCH = "BEVFormer on FCOS3D: +4% NDS at the first epoch from Occ-BEV pre-training (Fig. 3)"
 SEEING = [(S, BL, HEADLINE, ""), (P4, BL, HEADLINE, "")]  # what a score owes to seeing, above the layout prior
 KNOWS = [(P4, P4 + HELD, MOVING + SLOPE, "")]  # the forecast against its own present held still
 CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, or (arm, label fraction)
@@ -2787,7 +2786,9 @@ CLAIMS = {  # name -> [(a, b, metrics, the paper's number)]: a beats b; an arm, 
         *SEEING,
     ],
     "depth": [(arm, DE, HEADLINE, DD3D) for arm in ("depth, then 4D", P4, P3)] + [(DE, S, HEADLINE, "")],
-    "convergence": [(P4, S, CURVE, FIRST_EPOCH)],
+    "convergence": [
+        (P4, S, CURVE, "BEVFormer on FCOS3D: +4% NDS at the first epoch from Occ-BEV pre-training (Fig. 3)")
+    ],
     "fusion-frames": [
         ("3 keyframes", "1 keyframe", HEADLINE, "BEVFormer mAP 0.417 (1 keyframe), 0.438 (3) (Table 5)"),
         ("3 keyframes", "5 keyframes", HEADLINE, "BEVFormer mAP 0.438 (3 keyframes), 0.429 (5) (Table 5)"),
@@ -2806,11 +2807,12 @@ def experiment_claims(name, cfg: Config):
     a list-valued metric or None), the fraction cfg.label_fraction for a downstream task unless given."""
     out = []
     for a, b, metrics, paper in CLAIMS[name]:
+        by_task = paper if isinstance(paper, dict) else dict(detection=paper)
         for task, metric, *index in metrics:
             default = cfg.label_fraction if task in TASKS else None
             arms = [arm if isinstance(arm, tuple) else (arm, default) for arm in (a, b)]  # (arm, fraction) each
             entries = [(task, fraction, arm, metric, index[0] if index else None) for arm, fraction in arms]
-            out.append((*entries, paper.get(task, "") if isinstance(paper, dict) else paper))
+            out.append((*entries, by_task.get(task, "")))
     return out
 
 
@@ -3087,9 +3089,9 @@ def print_results(summary, seeds, cfg: Config):
     if band:
         print(
             f"  (all occupied scores {band['iou_moving'][0][-1]:.3f} in the band at {horizons[-1]}: its IoU there"
-            " is the share of the"
+            " is the share of the\n  band's voxels that are occupied, high because the fused LiDAR smears every moving"
+            " car along its path)"
         )
-        print("  band's voxels that are occupied, high because the fused LiDAR smears every moving car along its path)")
     steps = [v["steps"][0] for v in summary.values() if "steps" in v]
     if steps:
         print("\nOver the fine-tuning steps (mAVE: the velocity error in m/s, lower is better):")
@@ -3170,12 +3172,9 @@ def results_table(folders):
         sections += ["", f"## `{name}`", ""] + [f"- set {i}: `python uniworld.py {s}`" for i, s in enumerate(by_set, 1)]
         header = ["claim", "the paper"] + [f"set {i}" for i, _ in enumerate(by_set, 1)] + ["pooled"]
         sections += ["", markdown_row(header), markdown_row(["---"] * len(header))]
-        paper = None
         for judged in zip(*by_set.values(), pooled[name]):  # a claim, judged at each set's seeds and pooled
             c = judged[-1]
-            shown = "" if c["paper"] == paper else c["paper"] or "—"  # the paper's number once per run of claims
-            sections.append(markdown_row([c["claim"], shown] + [verdict_text(j) for j in judged]))
-            paper = c["paper"]
+            sections.append(markdown_row([c["claim"], c["paper"] or "—"] + [verdict_text(j) for j in judged]))
     lines = [
         "# Results",
         "",
@@ -3321,10 +3320,7 @@ def main(argv=None):
     kind = args.device.split(":")[0]
     cuda = torch.cuda.is_available()
     if kind != "cpu" and not (kind == "cuda" and cuda):
-        parser.error(
-            f"--device {args.device}: uniworld runs on cpu or cuda ({'a' if cuda else 'no'} CUDA device here); use cpu"
-            " or cuda"
-        )
+        parser.error(f"--device {args.device}: use cpu or cuda ({'a' if cuda else 'no'} CUDA device here)")
     if args.demo or args.experiment:
         name = "demo" if args.demo else args.experiment
         seeds = args.seeds or (1 if args.quick else EXPERIMENTS[name][3])
