@@ -993,13 +993,13 @@ def write_atomic(path, write):
             os.remove(tmp)
 
 
-# data_tiny/: a few sequences saved with every array (its README.md lists them),
-# for the notebooks and tests. The suite regenerates it and compares.
 def write_text(path, text):
     """Write text to the file at path, whole or not at all."""
     write_atomic(path, lambda p: open(p, "w").write(text))
 
 
+# data_tiny/: a few sequences saved with every array (its README.md lists them),
+# for the notebooks and tests. The suite regenerates it and compares.
 TINY_SEEDS = (7, 8)
 FIELDS = tuple(Config.__annotations__)
 DATA_FIELDS = FIELDS[: FIELDS.index("depth_bins")]  # the fields the data depend on: grid, time, sensors (and world)
@@ -2897,6 +2897,7 @@ def run_experiment(name, cfg: Config, seeds, folder, device, workers):
         rows, ev, models = run_seed(name, c, device, workers, 25 if demo else 0)  # log every 25 steps in the demo
         runs.append(rows)
     summary = summarize(runs)
+    # the claims whose entries were run (no semantic ones on a nuScenes dataroot without lidarseg)
     claims = judge([c for c in experiment_claims(name, cfg) if all(e[:3] in runs[0] for e in c[:2])], runs, cfg)
     print_results(summary, seeds, cfg)
     print_claims(claims)
@@ -3087,11 +3088,9 @@ def print_results(summary, seeds, cfg: Config):
     print_rows(summary, PER_HORIZON, horizons, seeds)
     band = summary.get(("occupancy", None, FULL))
     if band:
-        print(
-            f"  (all occupied scores {band['iou_moving'][0][-1]:.3f} in the band at {horizons[-1]}: its IoU there"
-            " is the share of the\n  band's voxels that are occupied, high because the fused LiDAR smears every moving"
-            " car along its path)"
-        )
+        share = band["iou_moving"][0][-1]
+        print(f"  (all occupied scores {share:.3f} in the band at {horizons[-1]}: its IoU there is the share of the")
+        print("  band's voxels that are occupied, high because the fused LiDAR smears every moving car along its path)")
     steps = [v["steps"][0] for v in summary.values() if "steps" in v]
     if steps:
         print("\nOver the fine-tuning steps (mAVE: the velocity error in m/s, lower is better):")
@@ -3289,7 +3288,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
     add = parser.add_argument
     add("--demo", action="store_true", help="pre-train, fine-tune, evaluate; write results.json and figures")
-    add("--experiment", choices=list(EXPERIMENTS)[1:], help="one of the paper's experiments")
+    add("--experiment", choices=[e for e in EXPERIMENTS if e != "demo"], help="one of the paper's experiments")
     add("--make-data", metavar="DIR", help="write the small dataset (data_tiny) into DIR")
     add("--bench", action="store_true", help="time rendering and the training step, against the machine's limit")
     add("--table", nargs="+", metavar="DIR", help="print the results document from DIR/*/results.json, pooled")
@@ -3315,7 +3314,7 @@ def main(argv=None):
             cfg = dataclasses.replace(cfg, **{name: type(getattr(cfg, name))(json.loads(text))})
         except (ValueError, TypeError) as e:
             parser.error(f"--set {item}: {e}")
-    if args.seeds is not None and args.seeds < 1 or args.workers < 0:
+    if (args.seeds is not None and args.seeds < 1) or args.workers < 0:
         parser.error("--seeds must be >= 1 and --workers >= 0")
     kind = args.device.split(":")[0]
     cuda = torch.cuda.is_available()
