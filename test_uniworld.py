@@ -1353,13 +1353,14 @@ def test_every_experiment_runs_quick(tmp_path, name, capsys):
 
 
 def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path, capsys):
-    args = ("--demo", "--quick", "--seed", "3", "--workers", "0", "--set", "finetune_steps=2", "--out", "o")
+    assert uw.QUICK["finetune_steps"] != 1  # so that --set below changes what --quick would do
+    args = ("--demo", "--quick", "--seed", "3", "--workers", "0", "--set", "finetune_steps=1", "--out", "o")
     out = run_cli(*args, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     res = json.load(open(tmp_path / "o" / "results.json"))
-    assert res["config"]["seed"] == 3 and res["config"]["finetune_steps"] == 2
+    assert res["config"]["seed"] == 3 and res["config"]["finetune_steps"] == 1
     fine_tuned = [line for line in out.stdout.splitlines() if line.lstrip().startswith("finetune")]
-    assert len(fine_tuned) == 9 and all(" step    2/2 " in line for line in fine_tuned)  # two steps each
+    assert len(fine_tuned) == 9 and all(" step    1/1 " in line for line in fine_tuned)  # one step each
     assert run_cli("--make-data", "d", cwd=tmp_path).returncode == 0 and (tmp_path / "d" / "scenes.npz").exists()
     # two seeds in a row: the second renders its scenes in worker processes forked after training (it once hung)
     two = run_cli("--experiment", "loss", "--quick", "--seeds", "2", "--out", "e", cwd=tmp_path)
@@ -1863,7 +1864,7 @@ def ddp_rank(rank, world, port, folder, fault):
     env = dict(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     os.environ.update(env, LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
-    uw.join_process_group("cpu", timeout=10)
+    uw.join_process_group("cpu", timeout=5 if fault == "hang" else 10)  # s: the hang test waits out the timeout
     if rank == 1 and fault == "raise":
         raise ValueError("rank 1 fails on purpose")
     if rank == 1 and fault == "hang":
@@ -1914,4 +1915,4 @@ def test_a_rank_that_fails_or_hangs_ends_the_run_with_an_error(tmp_path, fault):
     message = "rank 1 fails on purpose" if fault == "raise" else "imed out"  # gloo: "Timed out waiting ... for recv"
     with pytest.raises(torch.multiprocessing.ProcessRaisedException, match=message):
         torch.multiprocessing.spawn(ddp_rank, args=(2, free_port(), str(tmp_path), fault), nprocs=2)
-    assert time.time() - start < 50  # the group's 10 s timeout, not the sleeping rank's 60 s
+    assert time.time() - start < 50  # the group's 5 s timeout, not the sleeping rank's 60 s

@@ -641,7 +641,7 @@ def render_frame(scene: Scene, kf, cfg: Config, lidar=True):
     intrinsics, cam2ego, _ = camera_rig(cfg)
     pose = ego_pose(scene, t)
     v, u = np.indices(cfg.image_size)
-    pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(float)  # (Hi*Wi, 3) pixel centres
+    pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)  # (Hi*Wi, 3) pixel centres
     images = []
     depth = []
     for intr, c2e in zip(intrinsics, cam2ego):
@@ -2717,9 +2717,10 @@ METRIC_NAMES = dict(
 )
 PER_HORIZON = dict(occupancy=("iou", "iou_moving", "slope"), motion=("iou",))  # a value per horizon, now to +F
 SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
-# a tiny budget that runs every step in seconds; its numbers mean nothing
+# a tiny budget that runs every step in seconds, one sample a step; its numbers mean nothing
 QUICK = dict(
-    pretrain_steps=4, finetune_steps=3, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1, keyframes_per_scene=2
+    pretrain_steps=4, finetune_steps=2, batch_size=1, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1,
+    keyframes_per_scene=2
 )
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
 EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
