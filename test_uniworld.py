@@ -1363,7 +1363,8 @@ def test_command_line_options_do_what_they_say_and_bad_input_is_refused(tmp_path
     assert len(fine_tuned) == 9 and all(" step    1/1 " in line for line in fine_tuned)  # one step each
     assert run_cli("--make-data", "d", cwd=tmp_path).returncode == 0 and (tmp_path / "d" / "scenes.npz").exists()
     # two seeds in a row: the second renders its scenes in worker processes forked after training (it once hung)
-    two = run_cli("--experiment", "loss", "--quick", "--seeds", "2", "--out", "e", cwd=tmp_path)
+    one_step = ("--set", "pretrain_steps=1", "finetune_steps=1")
+    two = run_cli("--experiment", "loss", "--quick", "--seeds", "2", *one_step, "--out", "e", cwd=tmp_path)
     assert two.returncode == 0 and json.load(open(tmp_path / "e" / "loss-0-1" / "results.json"))["seeds"] == 2
     bad_input = [
         (("--demo", "--set", "no_such_field=3"), "no field 'no_such_field'"),

@@ -2719,8 +2719,13 @@ PER_HORIZON = dict(occupancy=("iou", "iou_moving", "slope"), motion=("iou",))  #
 SINGLE = dict(semantic=("miou",), detection=("map", "nds", "mAVE"), motion=("vpq",))
 # a tiny budget that runs every step in seconds, one sample a step; its numbers mean nothing
 QUICK = dict(
-    pretrain_steps=4, finetune_steps=2, batch_size=1, pretrain_scenes=2, labelled_scenes=2, eval_scenes=1,
-    keyframes_per_scene=2
+    pretrain_steps=4,
+    finetune_steps=2,
+    batch_size=1,
+    pretrain_scenes=2,
+    labelled_scenes=2,
+    eval_scenes=1,
+    keyframes_per_scene=2,
 )
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)  # of the labelled scenes: 1, 2, 4 and 8 of 8
 EXPERIMENT_FINETUNE = 3  # the other experiments fine-tune 3x the demo's steps: at 40 steps scratch uses few labels
