@@ -12,6 +12,9 @@ import subprocess
 import sys
 import time
 
+if "PYTEST_XDIST_WORKER" in os.environ:  # pyproject.toml runs the tests on 2 processes (pytest-xdist): one thread
+    os.environ["OMP_NUM_THREADS"] = "1"  # each, for torch here and in the notebooks' kernels and the subprocesses
+
 import numpy as np
 import pytest
 import torch
